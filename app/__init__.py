@@ -1,0 +1,1 @@
+"""carpal-denoise desktop viewer (PySide6 + pyvistaqt)."""

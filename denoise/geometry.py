@@ -1,0 +1,232 @@
+"""Geometry on triangle meshes and the reusable connectivity object :class:`Topology`.
+
+Connectivity depends only on the faces, so it is built once and shared by every
+method, every noise draw and every slider change; coordinates are passed per call.
+"""
+
+from __future__ import annotations
+
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
+
+__all__ = [
+    "Topology",
+    "face_areas",
+    "face_normals",
+    "vertex_normals",
+    "triangle_quality",
+]
+
+
+def _cross(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unnormalised face normals: ``(v1 - v0) x (v2 - v0)``, twice the area vector."""
+    v0 = V[F[:, 0]]
+    return np.cross(V[F[:, 1]] - v0, V[F[:, 2]] - v0)
+
+
+def _unit(X: np.ndarray) -> np.ndarray:
+    """Rows scaled to unit length; zero rows stay zero."""
+    norm = np.linalg.norm(X, axis=1, keepdims=True)
+    return np.divide(X, norm, out=np.zeros_like(X), where=norm > 0)
+
+
+def face_areas(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Triangle areas, shape ``(m,)``."""
+    return 0.5 * np.linalg.norm(_cross(V, F), axis=1)
+
+
+def face_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit face normals by the right-hand rule, shape ``(m, 3)``; zero for degenerate faces."""
+    return _unit(_cross(V, F))
+
+
+def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Unit area-weighted vertex normals, shape ``(n, 3)``.
+
+    Each vertex gets the normalised sum of the area vectors of its faces.  Unreferenced
+    vertices (and vertices whose face normals cancel) get the zero vector.
+    """
+    C = _cross(V, F)
+    N = np.zeros_like(V)
+    for k in range(3):
+        np.add.at(N, F[:, k], C)
+    return _unit(N)
+
+
+def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Circumradius over shortest edge per face (``1/sqrt(3)`` for an equilateral triangle).
+
+    Faces with zero area or a zero-length edge get ``inf``.
+    """
+    a = np.linalg.norm(V[F[:, 1]] - V[F[:, 2]], axis=1)
+    b = np.linalg.norm(V[F[:, 2]] - V[F[:, 0]], axis=1)
+    c = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)
+    area4 = 2.0 * np.linalg.norm(_cross(V, F), axis=1)  # 4 * area
+    shortest = np.minimum(np.minimum(a, b), c)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = (a * b * c) / area4 / shortest
+    q[~np.isfinite(q)] = np.inf
+    return q
+
+
+class Topology:
+    """Connectivity of a triangle mesh, computed lazily and cached.
+
+    Parameters
+    ----------
+    F : numpy.ndarray, shape (m, 3), int64
+        Triangles.  Duplicate and degenerate faces are allowed.
+    n_vertices : int
+        Number of vertices; indices in ``F`` must lie in ``0 .. n_vertices - 1``.
+
+    Notes
+    -----
+    Build one per face array and pass it to every method (``topology=``) so that a
+    parameter change does not rebuild the graph.  Attributes are read-only arrays.
+    """
+
+    def __init__(self, F: np.ndarray, n_vertices: int):
+        F = np.ascontiguousarray(F, dtype=np.int64)
+        if F.ndim != 2 or F.shape[1] != 3:
+            raise ValueError(f"F should have shape (m, 3), shape is {F.shape}")
+        if F.size and (F.min() < 0 or F.max() >= n_vertices):
+            raise ValueError(f"F has indices outside 0..{n_vertices - 1}")
+        self.F = F
+        self.F.setflags(write=False)
+        self.n_vertices = int(n_vertices)
+        self.n_faces = len(F)
+
+    # ----------------------------------------------------------------- edges
+    @cached_property
+    def _half_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Undirected edges (sorted pairs), the edge of each face side and use counts."""
+        F = self.F
+        sides = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
+        sides.sort(axis=1)
+        keep = sides[:, 0] != sides[:, 1]  # a repeated index is no edge
+        key = sides[:, 0] * self.n_vertices + sides[:, 1]
+        key = np.where(keep, key, -1)
+        uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
+        valid = uniq >= 0
+        offset = int((~valid).sum())
+        edges = np.stack([uniq[valid] // self.n_vertices, uniq[valid] % self.n_vertices], 1)
+        side_edge = inverse.reshape(-1) - offset  # -1 for sides that are no edge
+        return edges.astype(np.int64), side_edge.reshape(3, -1).T.copy(), counts[valid]
+
+    @cached_property
+    def edges(self) -> np.ndarray:
+        """Undirected edges ``(E, 2)`` with ``edges[:, 0] < edges[:, 1]``, sorted."""
+        return self._half_edges[0]
+
+    @cached_property
+    def face_edges(self) -> np.ndarray:
+        """Edge index of each face side ``(m, 3)``: sides (0,1), (1,2), (2,0); -1 if degenerate."""
+        return self._half_edges[1]
+
+    @cached_property
+    def edge_face_count(self) -> np.ndarray:
+        """Number of faces using each edge ``(E,)``: 1 boundary, 2 manifold, >2 non-manifold."""
+        return self._half_edges[2]
+
+    @cached_property
+    def boundary_vertices(self) -> np.ndarray:
+        """Boolean ``(n,)``: the vertex lies on a boundary or non-manifold edge."""
+        out = np.zeros(self.n_vertices, bool)
+        e = self.edges[self.edge_face_count != 2]
+        out[e.ravel()] = True
+        return out
+
+    # --------------------------------------------------------- vertex graph
+    @cached_property
+    def adjacency(self) -> sp.csr_matrix:
+        """Symmetric vertex adjacency pattern ``(n, n)``, CSR, no diagonal.
+
+        ``adjacency.data`` holds, for every stored entry, the index of its edge in
+        :attr:`edges`, so per-edge values map onto the CSR pattern with one gather:
+        ``values[adjacency.data]``.
+        """
+        n, E = self.n_vertices, self.edges
+        ids = np.arange(len(E), dtype=np.int64)
+        rows = np.concatenate([E[:, 0], E[:, 1]])
+        cols = np.concatenate([E[:, 1], E[:, 0]])
+        A = sp.csr_matrix((np.concatenate([ids, ids]), (rows, cols)), shape=(n, n))
+        A.sort_indices()
+        return A
+
+    @cached_property
+    def valence(self) -> np.ndarray:
+        """Number of distinct neighbours of each vertex ``(n,)``."""
+        return np.diff(self.adjacency.indptr)
+
+    @cached_property
+    def referenced(self) -> np.ndarray:
+        """Boolean ``(n,)``: the vertex belongs to at least one face."""
+        out = np.zeros(self.n_vertices, bool)
+        out[self.F.ravel()] = True
+        return out
+
+    @cached_property
+    def _components(self) -> tuple[int, np.ndarray]:
+        A = sp.csr_matrix(
+            (np.ones(len(self.edges)), (self.edges[:, 0], self.edges[:, 1])),
+            shape=(self.n_vertices, self.n_vertices),
+        )
+        return connected_components(A, directed=False)
+
+    @property
+    def n_components(self) -> int:
+        """Connected components of the vertex graph (an isolated vertex is one)."""
+        return int(self._components[0])
+
+    @property
+    def component_labels(self) -> np.ndarray:
+        return self._components[1]
+
+    def mean_edge_length(self, V: np.ndarray) -> float:
+        """Mean length of the undirected edges (Eq. 18 of the paper)."""
+        E = self.edges
+        if len(E) == 0:
+            return 0.0
+        return float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+
+    # ----------------------------------------------------------- face graph
+    @cached_property
+    def vertex_faces(self) -> sp.csr_matrix:
+        """Incidence ``(n, m)`` CSR: entry (i, j) is 1 when vertex i is a corner of face j."""
+        m = self.n_faces
+        rows = self.F.ravel()
+        cols = np.repeat(np.arange(m), 3)
+        A = sp.csr_matrix((np.ones(3 * m), (rows, cols)), shape=(self.n_vertices, m))
+        A.data[:] = 1.0  # a face listing one vertex twice still counts once
+        return A
+
+    @cached_property
+    def face_adjacency_edge(self) -> np.ndarray:
+        """Pairs of faces sharing an edge ``(P, 2)`` with ``p[:, 0] < p[:, 1]``."""
+        fe = self.face_edges.ravel()
+        faces = np.repeat(np.arange(self.n_faces), 3)
+        keep = fe >= 0
+        fe, faces = fe[keep], faces[keep]
+        A = sp.csr_matrix(
+            (np.ones(len(fe)), (faces, fe)), shape=(self.n_faces, len(self.edges))
+        )
+        return _pairs(A @ A.T)
+
+    @cached_property
+    def face_adjacency_vertex(self) -> sp.csr_matrix:
+        """Faces sharing at least one vertex ``(m, m)`` CSR, diagonal included."""
+        A = self.vertex_faces
+        B = (A.T @ A).tocsr()
+        B.data[:] = 1.0
+        B.sort_indices()
+        return B
+
+
+def _pairs(A: sp.spmatrix) -> np.ndarray:
+    """Upper-triangular nonzero pattern of a square sparse matrix as ``(P, 2)``."""
+    C = sp.triu(A, k=1).tocoo()
+    out = np.stack([C.row, C.col], axis=1).astype(np.int64)
+    return out[np.lexsort((out[:, 1], out[:, 0]))]

@@ -1,0 +1,1 @@
+"""The paper's denoiser (method ``ours``) -- being written; registers nothing yet."""

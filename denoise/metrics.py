@@ -1,0 +1,138 @@
+"""Error and quality metrics (paper Eqs. 20-22 and the extras of METHOD.md).
+
+All metrics compare a result ``U`` with a clean ``V`` that share the face array ``F``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .geometry import Topology, face_areas, face_normals, triangle_quality
+from .mesh import MeshError
+
+__all__ = [
+    "Metrics",
+    "compute_metrics",
+    "face_angle_error",
+    "face_normal_error",
+    "mean_quality",
+    "vertex_distance",
+    "signed_volume",
+]
+
+METRIC_NAMES = ("Eo_deg", "Ef", "Q", "mean_dist", "hausdorff", "volume_change", "flipped")
+
+
+def face_angle_error(V: np.ndarray, U: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Angle in degrees between clean and result unit face normals, per face ``(m,)``.
+
+    A degenerate face (zero normal) on either side counts as 90 degrees.
+    """
+    c = np.einsum("ij,ij->i", face_normals(V, F), face_normals(U, F))
+    return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
+
+
+def face_normal_error(V: np.ndarray, U: np.ndarray, F: np.ndarray) -> float:
+    """``Ef``: area-weighted mean of ``|n(t) - n(t_hat)|`` with the result's areas (Eq. 21)."""
+    diff = np.linalg.norm(face_normals(V, F) - face_normals(U, F), axis=1)
+    area = face_areas(U, F)
+    total = area.sum()
+    if total <= 0:
+        return float(diff.mean())
+    return float((area * diff).sum() / total)
+
+
+def mean_quality(U: np.ndarray, F: np.ndarray) -> float:
+    """``Q``: mean circumradius / shortest edge over the faces of ``U`` (Eq. 22).
+
+    Faces with zero area are left out (their ratio is infinite); if all are, ``inf``.
+    """
+    q = triangle_quality(U, F)
+    q = q[np.isfinite(q)]
+    return float(q.mean()) if len(q) else float("inf")
+
+
+def vertex_distance(V: np.ndarray, U: np.ndarray) -> np.ndarray:
+    """Euclidean distance of each result vertex to its clean position ``(n,)``."""
+    return np.linalg.norm(U - V, axis=1)
+
+
+def signed_volume(V: np.ndarray, F: np.ndarray) -> float:
+    """Signed enclosed volume by the divergence theorem (meaningful for closed meshes)."""
+    v0, v1, v2 = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    return float(np.einsum("ij,ij->i", v0, np.cross(v1, v2)).sum() / 6.0)
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """One row of the metric table.  ``nan`` marks a value that does not apply."""
+
+    Eo_deg: float
+    Ef: float
+    Q: float
+    mean_dist: float
+    hausdorff: float
+    volume_change: float
+    flipped: int
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def compute_metrics(
+    V_clean, U, F, *, topology: Topology | None = None, closed: bool | None = None
+) -> Metrics:
+    """All metrics of a result against its clean mesh.
+
+    Parameters
+    ----------
+    V_clean : numpy.ndarray, shape (n, 3) or None
+        Clean vertices.  ``None`` (a real scan, no ground truth): only ``Q`` is
+        computed and every other value is ``nan``.
+    U : numpy.ndarray, shape (n, 3)
+        Result vertices.
+    F : numpy.ndarray, shape (m, 3)
+        Faces shared by both.
+    closed : bool, optional
+        Whether the volume is meaningful; derived from ``topology`` (no boundary or
+        non-manifold edge) when not given.
+
+    Returns
+    -------
+    Metrics
+        ``Eo_deg`` mean face-normal angle in degrees; ``Ef`` Eq. 21; ``Q`` Eq. 22;
+        ``mean_dist`` and ``hausdorff`` the mean and max vertex distance divided by
+        the clean bounding-box diagonal; ``volume_change`` relative, closed meshes
+        only; ``flipped`` faces whose normal turned by more than 90 degrees.
+    """
+    U = np.asarray(U, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    Q = mean_quality(U, F)
+    nan = float("nan")
+    if V_clean is None:
+        return Metrics(nan, nan, Q, nan, nan, nan, 0)
+    V = np.asarray(V_clean, dtype=np.float64)
+    if V.shape != U.shape:
+        raise MeshError(f"clean mesh has shape {V.shape}, result has shape {U.shape}")
+    angles = face_angle_error(V, U, F)
+    dist = vertex_distance(V, U)
+    diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) or 1.0
+    if closed is None:
+        topo = topology if topology is not None else Topology(F, len(V))
+        closed = bool(np.all(topo.edge_face_count == 2))
+    vol_change = nan
+    if closed:
+        v0 = signed_volume(V, F)
+        if v0 != 0:
+            vol_change = (signed_volume(U, F) - v0) / abs(v0)
+    return Metrics(
+        Eo_deg=float(angles.mean()),
+        Ef=face_normal_error(V, U, F),
+        Q=Q,
+        mean_dist=float(dist.mean() / diag),
+        hausdorff=float(dist.max() / diag),
+        volume_change=float(vol_change),
+        flipped=int((angles > 90.0).sum()),
+    )

@@ -1,0 +1,107 @@
+"""Shared fixtures: small procedural meshes and the optional real-data folder."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def shared_mesh(relpath: str) -> Path:
+    """Path of a mesh in ../shared/data; skips the test when it is absent."""
+    path = SHARED_DATA / relpath
+    if not path.is_file():
+        pytest.skip(f"shared data not available: {relpath}")
+    return path
+
+
+def icosphere(subdivisions: int = 3, radius: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Unit icosphere by midpoint subdivision: closed, manifold, near-equilateral."""
+    t = (1.0 + 5**0.5) / 2.0
+    V = np.array(
+        [[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+         [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]], float)
+    F = np.array(
+        [[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9], [5, 11, 4],
+         [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8],
+         [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], np.int64)
+    V /= np.linalg.norm(V, axis=1, keepdims=True)
+    for _ in range(subdivisions):
+        cache: dict[tuple[int, int], int] = {}
+        verts = list(V)
+
+        def mid(a: int, b: int) -> int:
+            key = (min(a, b), max(a, b))
+            if key not in cache:
+                p = (verts[a] + verts[b]) / 2.0
+                verts.append(p / np.linalg.norm(p))
+                cache[key] = len(verts) - 1
+            return cache[key]
+
+        faces = []
+        for a, b, c in F:
+            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+            faces += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
+        V, F = np.array(verts), np.array(faces, np.int64)
+    return V * radius, F
+
+
+def grid_plane(n: int = 12, size: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Flat square z = 0 with n x n vertices (open boundary)."""
+    x, y = np.meshgrid(np.linspace(0, size, n), np.linspace(0, size, n), indexing="ij")
+    V = np.stack([x.ravel(), y.ravel(), np.zeros(n * n)], axis=1)
+    idx = np.arange(n * n).reshape(n, n)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    F = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]).astype(np.int64)
+    return V, F
+
+
+def cube(n: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Closed axis-aligned cube [-1, 1]^3, each side an n x n grid, shared edges welded."""
+    faces, verts = [], []
+    P, Fp = grid_plane(n, 2.0)
+    P = P - [1.0, 1.0, 0.0]
+    frames = [
+        (np.eye(3), 1.0), (np.eye(3)[[1, 0, 2]], -1.0),
+        (np.eye(3)[[1, 2, 0]], 1.0), (np.eye(3)[[2, 1, 0]], -1.0),
+        (np.eye(3)[[2, 0, 1]], 1.0), (np.eye(3)[[0, 2, 1]], -1.0),
+    ]
+    for k, (R, sgn) in enumerate(frames):
+        Q = P.copy()
+        Q[:, 2] = sgn
+        Q = Q @ R
+        faces.append(Fp + k * len(P))
+        verts.append(Q)
+    V = np.concatenate(verts)
+    F = np.concatenate(faces)
+    key = np.round(V, 9)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    V = V[first[order]]
+    F = rank[inverse.reshape(-1)][F]
+    # orient every face outward
+    n = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])
+    flip = np.einsum("ij,ij->i", n, V[F].mean(axis=1)) < 0
+    F[flip] = F[flip][:, [0, 2, 1]]
+    return V, F.astype(np.int64)
+
+
+@pytest.fixture
+def sphere():
+    return icosphere(3)
+
+
+@pytest.fixture
+def box():
+    return cube(8)
+
+
+@pytest.fixture
+def plane():
+    return grid_plane(12)

@@ -1,0 +1,281 @@
+"""Building blocks shared by the baselines (private module: the registry skips it).
+
+Everything here is vectorised numpy/scipy, takes plain arrays and returns new arrays;
+inputs are never modified.  The structures that depend only on the connectivity are
+cached per :class:`denoise.geometry.Topology` object (weakly: they go away with it), so a
+slider change in the GUI does not rebuild them.
+
+Stable API (other baselines import it):
+
+- :func:`face_centroids` -- ``(m, 3)`` triangle centroids.
+- :class:`FaceNeighbourhood` and :func:`face_neighbourhood` -- the faces around each face
+  (sharing a vertex or an edge) as flat, row-sorted ``rows``/``cols`` pair arrays plus a
+  CSR ``indptr``: per-pair weights ``w`` turn into ``sum_j w_ij x_j`` with
+  :meth:`FaceNeighbourhood.weighted_sum`.
+- :func:`mean_adjacent_centroid_distance` -- the usual spatial scale of face filters.
+- :func:`vertex_rings` -- the k-ring pattern of the vertex graph.
+- :class:`NormalMatcher`, :func:`match_normals` -- move vertices so that the faces take
+  prescribed normals (the vertex update of Sun et al. 2007 / Zheng et al. 2011).
+- :func:`unit_rows` -- rows scaled to unit length, zero rows kept zero.
+"""
+
+from __future__ import annotations
+
+import weakref
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from denoise.geometry import Topology
+
+__all__ = [
+    "FaceNeighbourhood",
+    "NormalMatcher",
+    "face_centroids",
+    "face_neighbourhood",
+    "match_normals",
+    "mean_adjacent_centroid_distance",
+    "unit_rows",
+    "vertex_rings",
+]
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _cached(topology: Topology, key, build):
+    """``build()`` once per ``(topology, key)``; later calls return the same object."""
+    store = _CACHE.setdefault(topology, {})
+    if key not in store:
+        store[key] = build()
+    return store[key]
+
+
+def unit_rows(X: np.ndarray) -> np.ndarray:
+    """Rows of ``X`` scaled to unit length; zero (and non-finite-norm) rows become zero.
+
+    Parameters
+    ----------
+    X : numpy.ndarray, shape (k, 3)
+
+    Returns
+    -------
+    numpy.ndarray, shape (k, 3)
+        A new array.
+    """
+    norm = np.sqrt(np.einsum("ij,ij->i", X, X))[:, None]
+    ok = np.isfinite(norm) & (norm > 0)
+    return np.divide(X, norm, out=np.zeros_like(X, dtype=np.float64), where=ok)
+
+
+def face_centroids(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """Triangle centroids ``(V[a] + V[b] + V[c]) / 3``, shape ``(m, 3)``."""
+    return (V[F[:, 0]] + V[F[:, 1]] + V[F[:, 2]]) / 3.0
+
+
+@dataclass(frozen=True)
+class FaceNeighbourhood:
+    """The neighbour faces of every face, as flat pair arrays in CSR order.
+
+    Attributes
+    ----------
+    rows, cols : numpy.ndarray, shape (P,), int64
+        Pair ``k`` says face ``cols[k]`` is a neighbour of face ``rows[k]``.  ``rows`` is
+        sorted; within a row ``cols`` is sorted.  Symmetric: ``(j, i)`` is stored with
+        ``(i, j)``.
+    indptr : numpy.ndarray, shape (m + 1,), int64
+        Row ``i`` occupies ``rows[indptr[i]:indptr[i + 1]]``.
+    n_faces : int
+    include_self : bool
+        Whether every face lists itself (pair ``(i, i)``).
+    kind : {'vertex', 'edge'}
+        Faces sharing at least a vertex, or sharing an edge.
+    """
+
+    rows: np.ndarray
+    cols: np.ndarray
+    indptr: np.ndarray
+    n_faces: int
+    include_self: bool
+    kind: str
+
+    def weighted_sum(self, weights: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """``out[i] = sum_k weights[k] * X[cols[k]]`` over the pairs of row ``i``.
+
+        Parameters
+        ----------
+        weights : numpy.ndarray, shape (P,)
+        X : numpy.ndarray, shape (m,) or (m, d)
+
+        Returns
+        -------
+        numpy.ndarray, shape (m,) or (m, d)
+        """
+        W = sp.csr_matrix(
+            (weights, self.cols, self.indptr), shape=(self.n_faces, self.n_faces)
+        )
+        return W @ X
+
+
+def face_neighbourhood(
+    topology: Topology, kind: str = "vertex", *, include_self: bool = True
+) -> FaceNeighbourhood:
+    """Faces around each face (cached per topology).
+
+    Parameters
+    ----------
+    topology : denoise.geometry.Topology
+    kind : {'vertex', 'edge'}
+        ``'vertex'``: faces sharing at least one vertex (the 1-ring of the face, used by
+        Zheng et al.'s local scheme); ``'edge'``: faces sharing an edge (at most three on a
+        manifold).
+    include_self : bool
+        List each face as its own neighbour.
+
+    Returns
+    -------
+    FaceNeighbourhood
+        Duplicate faces are distinct faces and neighbour each other; a face whose three
+        indices coincide has no edge and only vertex neighbours.
+    """
+    if kind not in ("vertex", "edge"):
+        raise ValueError(f"kind must be 'vertex' or 'edge', got {kind!r}")
+
+    def build() -> FaceNeighbourhood:
+        m = topology.n_faces
+        if kind == "vertex":
+            C = topology.face_adjacency_vertex.tocoo()
+            r, c = C.row.astype(np.int64), C.col.astype(np.int64)
+        else:
+            p = topology.face_adjacency_edge
+            r, c = np.concatenate([p[:, 0], p[:, 1]]), np.concatenate([p[:, 1], p[:, 0]])
+        off = r != c
+        r, c = r[off], c[off]
+        if include_self:
+            ids = np.arange(m, dtype=np.int64)
+            r, c = np.concatenate([r, ids]), np.concatenate([c, ids])
+        A = sp.csr_matrix((np.ones(len(r)), (r, c)), shape=(m, m))
+        A.sum_duplicates()
+        A.sort_indices()
+        indptr = A.indptr.astype(np.int64)
+        cols = A.indices.astype(np.int64)
+        rows = np.repeat(np.arange(m, dtype=np.int64), np.diff(indptr))
+        for arr in (rows, cols, indptr):
+            arr.setflags(write=False)
+        return FaceNeighbourhood(rows, cols, indptr, m, include_self, kind)
+
+    return _cached(topology, ("faces", kind, include_self), build)
+
+
+def mean_adjacent_centroid_distance(V: np.ndarray, F: np.ndarray, topology: Topology) -> float:
+    """Mean distance between the centroids of edge-adjacent faces.
+
+    This is the spatial scale ``sigma_c`` of Zheng et al. (2011) for multiplier 1.  Falls
+    back to the mean edge length when no two faces share an edge, and to 1 for a mesh
+    with no edge at all.
+    """
+    p = topology.face_adjacency_edge
+    if len(p):
+        C = face_centroids(V, F)
+        d = np.linalg.norm(C[p[:, 0]] - C[p[:, 1]], axis=1)
+        value = float(d.mean())
+        if value > 0:
+            return value
+    value = topology.mean_edge_length(V)
+    return value if value > 0 else 1.0
+
+
+def vertex_rings(topology: Topology, rings: int) -> sp.csr_matrix:
+    """Vertices within ``rings`` edges of each vertex, CSR ``(n, n)``, no diagonal.
+
+    The pattern is symmetric with sorted indices and ``data`` all ones (cached per
+    topology and ``rings``).  Isolated vertices have empty rows.
+    """
+    rings = int(rings)
+    if rings < 1:
+        raise ValueError(f"rings must be >= 1, got {rings}")
+
+    def build() -> sp.csr_matrix:
+        A = topology.adjacency.copy()
+        A.data = np.ones_like(A.data, dtype=np.float64)
+        R = A.copy()
+        for _ in range(rings - 1):
+            R = R + R @ A
+            R.data[:] = 1.0
+        C = R.tocoo()
+        off = C.row != C.col
+        n = topology.n_vertices
+        R = sp.csr_matrix((np.ones(int(off.sum())), (C.row[off], C.col[off])), shape=(n, n))
+        R.sort_indices()
+        return R
+
+    return _cached(topology, ("rings", rings), build)
+
+
+class NormalMatcher:
+    """Iterative vertex update towards prescribed face normals.
+
+    One step moves every free vertex by
+
+    ``x_i <- x_i + 1/|F_i| * sum_{f in F_i} n_f (n_f . (c_f - x_i))``
+
+    where ``F_i`` are the faces around ``x_i`` whose target normal ``n_f`` is non-zero
+    and ``c_f`` the current centroids: a gradient step on ``sum_f sum_{(i,j) in f}
+    (n_f . (x_j - x_i))^2`` (Sun et al. 2007, Eq. 11; Zheng et al. 2011, Eq. 10).
+
+    Parameters
+    ----------
+    F : numpy.ndarray, shape (m, 3)
+        Faces.
+    normals : numpy.ndarray, shape (m, 3)
+        Target unit normals; zero rows mark faces that must not pull (degenerate).
+    topology : denoise.geometry.Topology
+    fixed : numpy.ndarray of bool, shape (n,), optional
+        Vertices that stay where they are.
+
+    Notes
+    -----
+    Because the normals are fixed, ``sum_f n_f n_f^T`` per vertex is precomputed and a
+    step costs two sparse products.  Vertices with no pulling face do not move.
+    """
+
+    def __init__(self, F: np.ndarray, normals: np.ndarray, *, topology: Topology, fixed=None):
+        N = np.asarray(normals, dtype=np.float64)
+        if N.shape != (topology.n_faces, 3):
+            raise ValueError(f"normals should have shape ({topology.n_faces}, 3), shape is {N.shape}")
+        self.F = F
+        self.N = N
+        inc = topology.vertex_faces  # (n, m), 1 per distinct corner
+        pulls = (np.einsum("ij,ij->i", N, N) > 0).astype(np.float64)
+        count = inc @ pulls
+        outer = (N[:, :, None] * N[:, None, :]).reshape(-1, 9)
+        self._inc = inc
+        self._M = (inc @ outer).reshape(-1, 3, 3)
+        scale = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)
+        if fixed is not None:
+            scale = np.where(np.asarray(fixed, bool), 0.0, scale)
+        self._scale = scale[:, None]
+
+    def step(self, U: np.ndarray) -> np.ndarray:
+        """One update of the vertices ``U`` (shape ``(n, 3)``); returns a new array."""
+        d = np.einsum("ij,ij->i", self.N, face_centroids(U, self.F))  # n_f . c_f
+        b = self._inc @ (self.N * d[:, None])
+        Mx = np.einsum("ijk,ik->ij", self._M, U)
+        return U + self._scale * (b - Mx)
+
+
+def match_normals(
+    V: np.ndarray,
+    F: np.ndarray,
+    normals: np.ndarray,
+    *,
+    topology: Topology,
+    iterations: int = 10,
+    fixed=None,
+) -> np.ndarray:
+    """Run :class:`NormalMatcher` ``iterations`` times from ``V``; returns new vertices."""
+    matcher = NormalMatcher(F, normals, topology=topology, fixed=fixed)
+    U = np.array(V, dtype=np.float64, copy=True)
+    for _ in range(int(iterations)):
+        U = matcher.step(U)
+    return U

@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from denoise.geometry import Topology
+
 ROOT = Path(__file__).resolve().parents[1]
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
@@ -31,22 +33,14 @@ def icosphere(subdivisions: int = 3, radius: float = 1.0) -> tuple[np.ndarray, n
          [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1]], np.int64)
     V /= np.linalg.norm(V, axis=1, keepdims=True)
     for _ in range(subdivisions):
-        cache: dict[tuple[int, int], int] = {}
-        verts = list(V)
-
-        def mid(a: int, b: int) -> int:
-            key = (min(a, b), max(a, b))
-            if key not in cache:
-                p = (verts[a] + verts[b]) / 2.0
-                verts.append(p / np.linalg.norm(p))
-                cache[key] = len(verts) - 1
-            return cache[key]
-
-        faces = []
-        for a, b, c in F:
-            ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
-            faces += [[a, ab, ca], [b, bc, ab], [c, ca, bc], [ab, bc, ca]]
-        V, F = np.array(verts), np.array(faces, np.int64)
+        topo = Topology(F, len(V))
+        mid = V[topo.edges].mean(axis=1)
+        V = np.concatenate([V, mid / np.linalg.norm(mid, axis=1, keepdims=True)])
+        ab, bc, ca = (topo.face_edges + topo.n_vertices).T
+        a, b, c = F.T
+        F = np.concatenate(
+            [np.stack(t, 1) for t in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))]
+        )
     return V * radius, F
 
 

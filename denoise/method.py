@@ -1,1 +1,330 @@
-"""The paper's denoiser (method ``ours``) -- being written; registers nothing yet."""
+"""The paper's denoiser, Algorithm 1 of Salim & Ben Hamza, as method ``ours``.
+
+Each outer iteration ``k`` (METHOD.md fixes every ambiguity for preset ``paper``):
+
+1. kernel ``s_ij = exp(-|u_i - u_j|^2 / 2h^2)`` on the mesh edges from ``u^(k)``,
+   ``K = S + diag(1)`` (Eqs. 10-11; ``self_loops=False`` drops the unit diagonal),
+   ``h`` from the bandwidth rule (Eq. 17: ``1.4826 * sum_i MAD_i``);
+2. symmetric balancing ``W = X K X`` with ``x_i (K x)_i = 1`` (Eq. 12);
+3. ``L = I - W`` (Eq. 13), ``alpha = 1/d_min``, ``beta = 1/d_max`` with
+   ``d_i = sum_{j~i} s_ij`` unless given;
+4. solve ``(I + (alpha+beta) L) u = (I + alpha L) r`` for x, y, z together by CG from
+   ``u^(k)`` (Eq. 16), ``r = v`` (the noisy input, ``rhs='input'``) or ``u^(k)``
+   (``rhs='previous'``).
+
+Vertices without an edge are left in place and excluded from the system.
+
+Use :func:`denoise` for a one-shot call, :class:`OursSolver` to keep the
+precomputation (graph, CSR pattern) across calls, or the registry::
+
+    >>> from denoise import get_method
+    >>> result = get_method("ours").run(V, F, preset="paper")   # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Generator
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from .balancing import BALANCERS, BalanceInfo, balance
+from .geometry import Topology
+from .kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
+from .mesh import MeshError, as_mesh
+from .registry import Method, Param, Progress, register
+from .solve import cg
+
+__all__ = ["OursSolver", "denoise", "OURS", "PARAMS", "PRESETS"]
+
+PARAMS: tuple[Param, ...] = (
+    Param("outer_iterations", 5, 1, 200, kind="int", scale="log",
+          help="outer iterations of Algorithm 1 (kernel, balancing, solve)"),
+    Param("self_loops", True, kind="bool",
+          help="keep K_ii = 1 (Eq. 1 has w_ii); off drops the diagonal of K"),
+    Param("bandwidth_rule", "paper-sum", kind="choice", choices=tuple(BANDWIDTH_RULES),
+          help="how h is derived: paper-sum (Eq. 17 as printed), mean/median MAD, mean-edge"),
+    Param("bandwidth", None, 1e-12, 1e12, scale="log", optional=True,
+          help="explicit kernel bandwidth h (auto: from bandwidth_rule)"),
+    Param("bandwidth_scale", 1.0, 1e-3, 1e3, scale="log",
+          help="multiplier on h (the slider), applied to the rule or the explicit value"),
+    Param("kernel", "position", kind="choice", choices=tuple(KERNELS),
+          help="position: Eq. 10; position-normal also weighs vertex-normal differences"),
+    Param("normal_sigma", 0.5, 0.01, 2.0, scale="log",
+          help="width of the normal term of the position-normal kernel"),
+    Param("rhs", "input", kind="choice", choices=("input", "previous"),
+          help="right-hand side of Eq. 16: the noisy input v, or the previous estimate"),
+    Param("alpha", None, 0.0, 1000.0, optional=True,
+          help="data-term weight alpha (auto: 1/d_min of the weighted degree)"),
+    Param("beta", None, 0.0, 1000.0, optional=True,
+          help="smoothness weight beta (auto: 1/d_max of the weighted degree)"),
+    Param("balancing", "knight-ruiz", kind="choice", choices=tuple(BALANCERS),
+          help="symmetric balancing solver: Knight-Ruiz Newton or Sinkhorn-Knopp"),
+    Param("sinkhorn_tol", 1e-10, 1e-14, 1e-2, scale="log",
+          help="stop balancing at max |x_i (Kx)_i - 1| <= tol"),
+    Param("sinkhorn_maxiter", 1000, 1, 100000, kind="int", scale="log",
+          help="balancing iterations at most (Newton steps or Sinkhorn sweeps)"),
+    Param("cg_tol", 1e-10, 1e-14, 1e-1, scale="log",
+          help="stop CG at relative residual |b - Au| / |b| <= tol (each coordinate)"),
+    Param("cg_maxiter", 1000, 1, 100000, kind="int", scale="log",
+          help="CG iterations at most per outer iteration"),
+)
+
+#: The literal reading of the paper, every value spelled out (METHOD.md).
+PAPER = {
+    "outer_iterations": 5,
+    "self_loops": True,
+    "bandwidth_rule": "paper-sum",
+    "bandwidth": None,
+    "bandwidth_scale": 1.0,
+    "kernel": "position",
+    "rhs": "input",
+    "alpha": None,
+    "beta": None,
+    "balancing": "knight-ruiz",
+    "sinkhorn_tol": 1e-10,
+    "sinkhorn_maxiter": 1000,
+    "cg_tol": 1e-10,
+    "cg_maxiter": 1000,
+}
+
+PRESETS: dict[str, dict] = {
+    "paper": PAPER,
+    "default": dict(PAPER),
+}
+
+_DEFAULTS = {p.name: p.default for p in PARAMS}
+
+
+@dataclass(frozen=True)
+class Operators:
+    """The matrices of one outer iteration (see :meth:`OursSolver.operators`)."""
+
+    h: float
+    s: np.ndarray
+    K: sp.csr_matrix
+    x: np.ndarray
+    W: sp.csr_matrix
+    alpha: float
+    beta: float
+    A: sp.csr_matrix
+    b: np.ndarray
+    balance_info: BalanceInfo
+
+
+class OursSolver:
+    """Precomputed graph of one face array; runs method ``ours`` on any coordinates.
+
+    Parameters
+    ----------
+    F : array_like, shape (m, 3), optional
+        Triangles (give ``F`` and ``n_vertices``, or ``topology``).
+    n_vertices : int, optional
+    topology : Topology, optional
+        Reused as is; the kernel graph is cached with it, so every solver (and every
+        registry call) built on the same topology shares one precomputation.
+
+    Examples
+    --------
+    >>> solver = OursSolver(F, len(V))                      # doctest: +SKIP
+    >>> U, info = solver.run(V, rhs="previous", beta=2.0)   # doctest: +SKIP
+    >>> info["records"][-1]["cg_iterations"]                # doctest: +SKIP
+    """
+
+    def __init__(self, F=None, n_vertices: int | None = None, *, topology: Topology | None = None):
+        if topology is None:
+            if F is None or n_vertices is None:
+                raise ValueError("give F and n_vertices, or topology")
+            topology = Topology(np.asarray(F, dtype=np.int64), int(n_vertices))
+        self.topology = topology
+        self.graph = KernelGraph.for_topology(topology)
+
+    def steps(self, V, **params) -> Generator[Progress, None, tuple[np.ndarray, dict]]:
+        """Generator over the outer iterations; returns ``(U, info)``.
+
+        Parameters are those of :data:`PARAMS` (missing ones take their defaults).
+        ``info["records"]`` has one dict per outer iteration: ``h``, ``alpha``,
+        ``beta``, ``sinkhorn_iterations``, ``sinkhorn_matvecs``, ``sinkhorn_residual``,
+        ``sinkhorn_converged``, ``cg_iterations``, ``cg_residual`` (max over x, y, z),
+        ``cg_converged``, ``change`` (max vertex displacement) and ``seconds``.
+        """
+        p = self._params(params)
+        V = np.asarray(V, dtype=np.float64)
+        if V.shape != (self.graph.n_vertices, 3):
+            raise MeshError(f"V should have shape ({self.graph.n_vertices}, 3), shape is {V.shape}")
+        g = self.graph
+        out = V.copy()
+        records: list[dict] = []
+        if g.n == 0 or g.n_edges == 0:
+            yield Progress(1.0, "no edges: nothing to do", 0)
+            return out, {"iterations": 0, "records": records}
+        v = np.array(g.restrict(V), dtype=np.float64, order="C")
+        u = v.copy()
+        x_prev = None
+        n_outer = int(p["outer_iterations"])
+        for k in range(n_outer):
+            t0 = time.perf_counter()
+            ops = self.operators(u, v, x0=x_prev, _checked=p)
+            x_prev = np.where(ops.x > 0, ops.x, 1.0)  # warm start of the next balancing
+            binfo, alpha, beta, A, b = ops.balance_info, ops.alpha, ops.beta, ops.A, ops.b
+            u_new, cinfo = cg(A, b, u, rtol=float(p["cg_tol"]), maxiter=int(p["cg_maxiter"]))
+            change = float(np.sqrt(((u_new - u) ** 2).sum(axis=1)).max())
+            u = u_new
+            rec = {
+                "iteration": k + 1,
+                "h": ops.h,
+                "alpha": alpha,
+                "beta": beta,
+                "sinkhorn_iterations": binfo.iterations,
+                "sinkhorn_matvecs": binfo.matvecs,
+                "sinkhorn_residual": binfo.residual,
+                "sinkhorn_converged": binfo.converged,
+                "zero_rows": binfo.zero_rows,
+                "cg_iterations": cinfo.iterations,
+                "cg_residual": cinfo.max_residual,
+                "cg_converged": cinfo.converged,
+                "change": change,
+                "seconds": time.perf_counter() - t0,
+            }
+            records.append(rec)
+            yield Progress((k + 1) / n_outer,
+                           f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
+                           f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1)
+        if g.all_active:
+            out = u
+        else:
+            out[g.active] = u
+        info = {
+            "iterations": len(records),
+            "records": records,
+            "converged": all(r["sinkhorn_converged"] and r["cg_converged"] for r in records),
+        }
+        return out, info
+
+    def operators(self, U, V=None, *, x0=None, _checked=None, **params) -> Operators:
+        """The matrices of one outer iteration at the estimate ``U`` (active vertices).
+
+        Parameters
+        ----------
+        U : numpy.ndarray, shape (n_active, 3)
+            Current estimate on :attr:`KernelGraph.active` (all vertices for a mesh
+            without isolated ones).
+        V : numpy.ndarray, shape (n_active, 3), optional
+            Noisy input for the right-hand side (default ``U``).
+        x0 : numpy.ndarray, optional
+            Warm start of the balancing.
+        **params
+            As for :meth:`steps`.
+
+        Returns
+        -------
+        Operators
+            ``h``, edge similarities ``s``, ``K``, scaling ``x``, ``W``, ``alpha``,
+            ``beta``, the system matrix ``A = I + (alpha+beta) L`` and right-hand side
+            ``b`` of Eq. 16.
+        """
+        p = _checked if _checked is not None else self._params(params)
+        g = self.graph
+        u = np.asarray(U, dtype=np.float64)
+        v = u if V is None else np.asarray(V, dtype=np.float64)
+        kd = 1.0 if p["self_loops"] else 0.0
+        lengths = g.edge_lengths(u)
+        if p["bandwidth"] is not None:
+            h = float(p["bandwidth"])
+        else:
+            h = bandwidth(g, lengths, p["bandwidth_rule"])
+        h *= float(p["bandwidth_scale"])
+        s = edge_similarity(g, u, h, lengths=lengths, kernel=p["kernel"],
+                            normal_sigma=float(p["normal_sigma"]))
+        Kdata = g.fill(s, kd)
+        K = g.matrix(Kdata)
+        x, binfo = balance(K, method=p["balancing"], x0=x0, tol=float(p["sinkhorn_tol"]),
+                           maxiter=int(p["sinkhorn_maxiter"]))
+        dead = x <= 0  # rows of K without any weight: those vertices stay in place
+        # weighted degree without the diagonal, d_i = sum_{j~i} s_ij
+        d = np.bincount(g.edges[:, 0], s, g.n) + np.bincount(g.edges[:, 1], s, g.n)
+        live_d = d[d > 0]
+        dmin = float(live_d.min()) if live_d.size else 0.0
+        dmax = float(live_d.max()) if live_d.size else 0.0
+        alpha = p["alpha"] if p["alpha"] is not None else (1.0 / dmin if dmin > 0 else 0.0)
+        beta = p["beta"] if p["beta"] is not None else (1.0 / dmax if dmax > 0 else 0.0)
+        alpha, beta = float(alpha), float(beta)
+        Wdata = Kdata * x[g.rows]
+        Wdata *= x[g.indices]
+        if dead.any():
+            Wdata[g.diagonal[dead]] = 1.0
+        W = g.matrix(Wdata)
+        base = v if p["rhs"] == "input" else u
+        b = base + alpha * (base - W @ base)
+        c = alpha + beta
+        Adata = Wdata * (-c)
+        Adata[g.diagonal] += 1.0 + c
+        A = g.matrix(Adata)
+        return Operators(h, s, K, x, W, alpha, beta, A, b, binfo)
+
+    def _params(self, params) -> dict:
+        unknown = set(params) - set(_DEFAULTS)
+        if unknown:
+            raise MeshError(f"method ours has no parameter(s) {', '.join(sorted(unknown))}")
+        return {**_DEFAULTS, **{k: OURS.param(k).validate(x) for k, x in params.items()}}
+
+    def run(self, V, **params) -> tuple[np.ndarray, dict]:
+        """Run all outer iterations; return ``(U, info)`` (see :meth:`steps`)."""
+        gen = self.steps(V, **params)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+
+
+def denoise(V, F, *, preset: str | None = "paper", topology: Topology | None = None, **params):
+    """Denoise a mesh with method ``ours``; arrays in, a new array out.
+
+    Parameters
+    ----------
+    V : array_like, shape (n, 3)
+        Noisy vertices (not modified).
+    F : array_like, shape (m, 3)
+        Triangles.
+    preset : str or None
+        ``'paper'`` (the literal reading), ``'default'`` or another name in
+        :data:`PRESETS`; ``None`` starts from the parameters' own defaults.
+    topology : Topology, optional
+        Reuse a precomputed topology (and its cached kernel graph).
+    **params
+        Overrides, validated against :data:`PARAMS`.
+
+    Returns
+    -------
+    U : numpy.ndarray, shape (n, 3)
+    info : dict
+        ``iterations`` and ``records`` (one per outer iteration, see
+        :meth:`OursSolver.steps`).
+    """
+    V, F = as_mesh(V, F)
+    values = OURS.resolve(preset, params) if preset is not None else dict(params)
+    if topology is None:
+        topology = Topology(F, len(V))
+    return OursSolver(topology=topology).run(V, **values)
+
+
+def _iterate(V, F, *, topology, **params):
+    return (yield from OursSolver(topology=topology).steps(V, **params))
+
+
+OURS = register(
+    Method(
+        name="ours",
+        label="Ours (Salim & Ben Hamza)",
+        summary="Gaussian-kernel graph, Sinkhorn-balanced doubly stochastic Laplacian, "
+        "CG solve of (I + (a+b)L) u = (I + aL) v (Algorithm 1)",
+        iterate=_iterate,
+        params=PARAMS,
+        presets=PRESETS,
+        reference="Salim & Ben Hamza, Fast Feature-Preserving Approach to Carpal Bone "
+        "Surface Denoising",
+    )
+)

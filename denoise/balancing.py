@@ -1,0 +1,248 @@
+"""Symmetric matrix balancing (paper Eq. 12): find ``x > 0`` with ``x_i (K x)_i = 1``.
+
+Then ``W = X K X`` (``X = diag(x)``, i.e. ``C^{-1/2} = X`` in the paper's notation) is
+symmetric and doubly stochastic.  Two solvers share one stopping rule and one info
+record, in the style of :mod:`scipy.sparse.linalg`:
+
+* :func:`knight_ruiz` -- the Newton/CG method of Knight & Ruiz (2013), the paper's
+  reference [22]; converges in a few dozen matrix-vector products;
+* :func:`sinkhorn_knopp` -- the symmetric fixed-point iteration
+  ``x <- x * (x * Kx)^(-1/2)``, simple and linearly convergent.
+
+Stopping rule (both): ``max_i |x_i (K x)_i - 1| <= tol`` over the rows with a
+nonzero sum.  A zero row (a vertex with no weight at all) gets ``x_i = 0``, is left
+out of the residual and is counted in ``info.zero_rows``; the caller decides what such
+a vertex does (method ``ours`` leaves it in place).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["BalanceInfo", "balance", "knight_ruiz", "sinkhorn_knopp", "BALANCERS"]
+
+
+@dataclass(frozen=True)
+class BalanceInfo:
+    """What a balancing run did.
+
+    Attributes
+    ----------
+    iterations : int
+        Outer iterations (Newton steps for Knight--Ruiz, sweeps for Sinkhorn).
+    matvecs : int
+        Products with ``K``: the cost.
+    residual : float
+        Final ``max_i |x_i (K x)_i - 1|`` over nonzero rows.
+    converged : bool
+        ``residual <= tol``.
+    zero_rows : int
+        Rows of ``K`` that sum to zero (``x_i = 0`` there).
+    """
+
+    iterations: int
+    matvecs: int
+    residual: float
+    converged: bool
+    zero_rows: int = 0
+
+
+def _setup(K, x0):
+    n = K.shape[0]
+    if K.shape != (n, n):
+        raise ValueError(f"K should be square, shape is {K.shape}")
+    rowsum = np.asarray(K @ np.ones(n)).reshape(-1)
+    if np.any(rowsum < 0) or not np.all(np.isfinite(rowsum)):
+        raise ValueError("K should be nonnegative and finite")
+    live = rowsum > 0
+    if x0 is None:
+        # exact for a regular graph, a good start for a mesh
+        x = np.divide(1.0, np.sqrt(rowsum), out=np.zeros(n), where=live)
+    else:
+        x = np.array(x0, dtype=np.float64).reshape(-1)
+        if x.shape != (n,):
+            raise ValueError(f"x0 should have shape ({n},), shape is {x.shape}")
+        if np.any(x[live] <= 0) or not np.all(np.isfinite(x)):
+            raise ValueError("x0 should be positive and finite")
+        x = np.where(live, x, 0.0)
+    return x, live, int((~live).sum())
+
+
+def _resid(x, Kx, live):
+    v = x * Kx
+    r = np.where(live, 1.0 - v, 0.0)
+    return v, r, float(np.abs(r).max()) if len(r) else 0.0
+
+
+def knight_ruiz(
+    K,
+    *,
+    x0: np.ndarray | None = None,
+    tol: float = 1e-10,
+    maxiter: int = 100,
+    callback: Callable[[np.ndarray, float], object] | None = None,
+    delta: float = 0.1,
+    Delta: float = 3.0,
+) -> tuple[np.ndarray, BalanceInfo]:
+    """Balance a symmetric nonnegative matrix by the Knight--Ruiz Newton method.
+
+    Parameters
+    ----------
+    K : sparse matrix, ndarray or LinearOperator, shape (n, n)
+        Symmetric, nonnegative; only ``K @ x`` is used.
+    x0 : numpy.ndarray, shape (n,), optional
+        Positive initial scaling (a previous solution warm-starts well).  Default
+        ``1 / sqrt(K 1)``.
+    tol : float
+        Stop when ``max_i |x_i (K x)_i - 1| <= tol`` (keyword only).
+    maxiter : int
+        Newton steps at most; each runs an inner CG on ``(X K X + diag(x K x)) y``.
+    callback : callable, optional
+        ``callback(x, residual)`` after every Newton step.
+    delta, Delta : float
+        Bounds on the Newton update factor ``y`` (the inner CG stops at the boundary of
+        ``delta <= y <= Delta``), as in Knight & Ruiz (2013), Algorithm 3.
+
+    Returns
+    -------
+    x : numpy.ndarray, shape (n,)
+        The scaling; ``W = diag(x) K diag(x)``.
+    info : BalanceInfo
+
+    Notes
+    -----
+    Written from the description in P. A. Knight and D. Ruiz, "A fast algorithm for
+    matrix balancing", IMA J. Numer. Anal. 33 (2013): Newton's method on
+    ``x * (K x) = 1`` with an inexact inner CG whose tolerance follows the outer
+    residual (forcing terms ``eta``), which keeps the total number of products low.
+    """
+    x, live, zero_rows = _setup(K, x0)
+    n = len(x)
+    Kx = np.asarray(K @ x).reshape(-1)
+    matvecs = 2
+    v, rk, res = _resid(x, Kx, live)
+    g, etamax = 0.9, 0.1
+    eta = etamax
+    rout = float(rk @ rk)
+    rold = rout
+    it = 0
+    vsafe = np.where(live, v, 1.0)
+    while res > tol and it < maxiter:
+        it += 1
+        y = np.ones(n)
+        innertol = max(eta**2 * rout, (0.5 * tol) ** 2)
+        rho = rout
+        k = 0
+        p = None
+        Z = None
+        rho_old = 1.0
+        while rho > innertol:
+            k += 1
+            if k == 1:
+                Z = rk / vsafe
+                p = Z.copy()
+                rho = float(rk @ Z)
+            else:
+                p = Z + (rho / rho_old) * p
+            w = x * np.asarray(K @ (x * p)).reshape(-1) + v * p
+            matvecs += 1
+            pw = float(p @ w)
+            if not pw > 0:
+                break
+            a = rho / pw
+            ap = a * p
+            ynew = y + ap
+            if ynew.min() <= delta:
+                neg = ap < 0
+                y = y + min(1.0, float(((delta - y[neg]) / ap[neg]).min())) * ap
+                break
+            if ynew.max() >= Delta:
+                big = ynew > Delta
+                y = y + min(1.0, float(((Delta - y[big]) / ap[big]).min())) * ap
+                break
+            y = ynew
+            rk = rk - a * w
+            rho_old = rho
+            Z = rk / vsafe
+            rho = float(rk @ Z)
+            if k >= 10 * n + 10:  # cannot happen in exact arithmetic
+                break
+        x = x * y
+        Kx = np.asarray(K @ x).reshape(-1)
+        matvecs += 1
+        v, rk, res = _resid(x, Kx, live)
+        vsafe = np.where(live & (v > 0), v, 1.0)
+        rout = float(rk @ rk)
+        rat = rout / rold if rold > 0 else 0.0
+        rold = rout
+        eta_o = eta
+        eta = g * rat
+        if g * eta_o**2 > 0.1:
+            eta = max(eta, g * eta_o**2)
+        eta = max(min(eta, etamax), 0.5 * tol / max(np.sqrt(rout), 1e-300))
+        if callback is not None:
+            callback(x, res)
+        if not np.all(np.isfinite(x)):
+            raise FloatingPointError("Knight-Ruiz balancing produced non-finite scalings")
+    return x, BalanceInfo(it, matvecs, res, res <= tol, zero_rows)
+
+
+def sinkhorn_knopp(
+    K,
+    *,
+    x0: np.ndarray | None = None,
+    tol: float = 1e-10,
+    maxiter: int = 10000,
+    callback: Callable[[np.ndarray, float], object] | None = None,
+) -> tuple[np.ndarray, BalanceInfo]:
+    """Balance a symmetric nonnegative matrix by the symmetric Sinkhorn--Knopp iteration.
+
+    Each sweep sets ``x <- x / sqrt(x * (K x))`` (the geometric mean of ``x`` and
+    ``1 / (K x)``), which keeps the iterate symmetric; it converges linearly with
+    rate ``(1 - lambda_min(W)) / 2``.
+
+    Parameters
+    ----------
+    K : sparse matrix, ndarray or LinearOperator, shape (n, n)
+        Symmetric and nonnegative.
+    x0 : numpy.ndarray, shape (n,), optional
+        Positive initial scaling; default ``1 / sqrt(K 1)``.
+    tol : float
+        Stop when ``max_i |x_i (K x)_i - 1| <= tol`` (keyword only).
+    maxiter : int
+        Sweeps at most (one product with ``K`` each).
+    callback : callable, optional
+        ``callback(x, residual)`` after every sweep.
+
+    Returns
+    -------
+    x : numpy.ndarray, shape (n,)
+    info : BalanceInfo
+    """
+    x, live, zero_rows = _setup(K, x0)
+    Kx = np.asarray(K @ x).reshape(-1)
+    matvecs = 2
+    v, _, res = _resid(x, Kx, live)
+    it = 0
+    while res > tol and it < maxiter:
+        it += 1
+        x = np.divide(x, np.sqrt(v), out=np.zeros_like(x), where=live & (v > 0))
+        Kx = np.asarray(K @ x).reshape(-1)
+        matvecs += 1
+        v, _, res = _resid(x, Kx, live)
+        if callback is not None:
+            callback(x, res)
+    return x, BalanceInfo(it, matvecs, res, res <= tol, zero_rows)
+
+
+BALANCERS = {"knight-ruiz": knight_ruiz, "sinkhorn": sinkhorn_knopp}
+
+
+def balance(K, *, method: str = "knight-ruiz", **kwargs) -> tuple[np.ndarray, BalanceInfo]:
+    """Dispatch to :func:`knight_ruiz` or :func:`sinkhorn_knopp` by name."""
+    if method not in BALANCERS:
+        raise ValueError(f"balancing method must be one of {', '.join(BALANCERS)}, got {method!r}")
+    return BALANCERS[method](K, **kwargs)

@@ -1,0 +1,281 @@
+"""Kernel similarity on the mesh graph (paper Eqs. 10, 11 and 17).
+
+:class:`KernelGraph` is the precomputation of method ``ours``: it is built once per
+face array (from a :class:`~denoise.geometry.Topology`) and holds
+
+* the *active* vertices (those with at least one edge; isolated vertices are left
+  where they are and excluded from the system, METHOD.md),
+* the undirected edges in active numbering,
+* one CSR sparsity pattern **with the diagonal** (``indptr``, ``indices``) and, per
+  stored entry, where its value comes from (an edge id, or the diagonal), so a new
+  kernel fills the pattern with one gather and no sparse construction,
+* the 1-ring of every vertex grouped by valence, so per-vertex medians are computed
+  with ``numpy.sort`` along rows of dense blocks instead of a loop over vertices.
+
+Coordinates are passed per call, so a slider change re-runs without rebuilding it.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import numpy as np
+import scipy.sparse as sp
+
+from .geometry import Topology
+
+__all__ = [
+    "BANDWIDTH_RULES",
+    "KERNELS",
+    "MAD_SCALE",
+    "KernelGraph",
+    "bandwidth",
+    "edge_similarity",
+]
+
+#: Consistency constant of the MAD for a normal distribution (Eq. 17).
+MAD_SCALE = 1.4826
+
+BANDWIDTH_RULES = {
+    "paper-sum": "1.4826 * sum of the per-vertex MADs (Eq. 17 as printed)",
+    "mean": "1.4826 * mean of the per-vertex MADs",
+    "median": "1.4826 * median of the per-vertex MADs",
+    "mean-edge": "mean edge length of the current estimate",
+}
+
+KERNELS = {
+    "position": "exp(-|u_i - u_j|^2 / 2h^2) (Eq. 10)",
+    "position-normal": "Eq. 10 times exp(-|n_i - n_j|^2 / 2 sigma_n^2), n the vertex normals",
+}
+
+
+def _index_dtype(n: int):
+    return np.int32 if n < np.iinfo(np.int32).max else np.int64
+
+
+class KernelGraph:
+    """Connectivity cached for the kernel, the balancing and the solve.
+
+    Parameters
+    ----------
+    topology : Topology
+        Connectivity of the mesh (edges, adjacency).  Use :meth:`for_topology` to get
+        the cached instance belonging to a topology.
+
+    Attributes
+    ----------
+    n_vertices : int
+        Vertices of the mesh.
+    active : numpy.ndarray of int64
+        Vertices with at least one edge, ascending; the system is solved on these.
+    n : int
+        ``len(active)``, the size of the system.
+    edges : numpy.ndarray, shape (E, 2)
+        Undirected edges in active numbering (``edges[:, 0] < edges[:, 1]``).
+    indptr, indices : numpy.ndarray
+        CSR pattern of ``K`` on the active vertices, diagonal included, sorted columns.
+    source : numpy.ndarray
+        For every stored entry, the edge id whose value it holds, or ``E`` for the
+        diagonal: ``numpy.append(edge_values, diag)[source]`` is the CSR ``data``.
+    diagonal : numpy.ndarray
+        Positions of the diagonal entries in the pattern, row order.
+    rows : numpy.ndarray
+        Row of every stored entry.
+    valence : numpy.ndarray
+        Number of neighbours of every active vertex.
+    """
+
+    _cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    def __init__(self, topology: Topology):
+        self.topology = topology
+        self.n_vertices = topology.n_vertices
+        valence_all = topology.valence
+        self.active = np.flatnonzero(valence_all > 0).astype(np.int64)
+        n = len(self.active)
+        self.n = n
+        self.all_active = n == self.n_vertices
+        local = np.full(self.n_vertices, -1, dtype=np.int64)
+        local[self.active] = np.arange(n)
+        E = local[topology.edges] if len(topology.edges) else np.zeros((0, 2), np.int64)
+        self.edges = E
+        n_edges = len(E)
+        self.n_edges = n_edges
+
+        # CSR pattern with the diagonal: entries (i, j) for every edge in both
+        # directions plus (i, i); "source" says which value each entry holds.
+        rows = np.concatenate([E[:, 0], E[:, 1], np.arange(n)])
+        cols = np.concatenate([E[:, 1], E[:, 0], np.arange(n)])
+        src = np.concatenate([np.arange(n_edges), np.arange(n_edges), np.full(n, n_edges)])
+        order = np.lexsort((cols, rows))
+        idt = _index_dtype(max(len(rows), n) + 1)
+        self.rows = rows[order].astype(idt)
+        self.indices = cols[order].astype(idt)
+        self.source = src[order].astype(_index_dtype(n_edges + 1))
+        counts = np.bincount(rows, minlength=n)
+        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(idt)
+        self.diagonal = np.flatnonzero(self.rows == self.indices)
+        self.valence = counts - 1
+
+        # 1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17)
+        self._rings: list[tuple[np.ndarray, np.ndarray]] = []
+        off = self.source != n_edges
+        ring_src = self.source[off]
+        ring_ptr = self.indptr[:-1].astype(np.int64) - np.arange(n)  # diagonal removed
+        for k in np.unique(self.valence):
+            verts = np.flatnonzero(self.valence == k)
+            pos = ring_ptr[verts][:, None] + np.arange(k)
+            self._rings.append((verts, ring_src[pos]))
+
+    # ------------------------------------------------------------ construction
+    @classmethod
+    def for_topology(cls, topology: Topology) -> KernelGraph:
+        """The graph of ``topology``, built on first use and cached with it."""
+        graph = cls._cache.get(topology)
+        if graph is None:
+            graph = cls(topology)
+            cls._cache[topology] = graph
+        return graph
+
+    # ----------------------------------------------------------------- values
+    def restrict(self, U: np.ndarray) -> np.ndarray:
+        """Rows of the active vertices (``U`` itself when every vertex is active)."""
+        return U if self.all_active else U[self.active]
+
+    def edge_lengths(self, U: np.ndarray) -> np.ndarray:
+        """Edge lengths ``(E,)`` of active coordinates ``U`` (shape ``(n, 3)``)."""
+        d = U[self.edges[:, 0]] - U[self.edges[:, 1]]
+        return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+    def vertex_mad(self, lengths: np.ndarray) -> np.ndarray:
+        """Per-vertex MAD of the 1-ring edge lengths ``(n,)`` (Eq. 17, METHOD.md).
+
+        ``MAD_i = median_j |x_j - median(x)|`` with ``x_j = |u_i - u_j|`` over the
+        neighbours of ``i``; an even count takes the mean of the two middle values.
+        """
+        out = np.empty(self.n)
+        for verts, ids in self._rings:
+            X = lengths[ids]
+            X.sort(axis=1)
+            med = _sorted_median(X)
+            X -= med[:, None]
+            np.abs(X, out=X)
+            X.sort(axis=1)
+            out[verts] = _sorted_median(X)
+        return out
+
+    def fill(self, edge_values: np.ndarray, diag) -> np.ndarray:
+        """CSR ``data`` for the pattern: ``edge_values`` off the diagonal, ``diag`` on it."""
+        data = np.empty(len(edge_values) + 1)
+        data[:-1] = edge_values
+        if np.ndim(diag) == 0:
+            data[-1] = diag
+            return data[self.source]
+        out = data[self.source]
+        out[self.diagonal] = diag
+        return out
+
+    def matrix(self, data: np.ndarray) -> sp.csr_matrix:
+        """A CSR matrix on the cached pattern (no copy of the pattern, no checks)."""
+        return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
+
+    def vertex_normals(self, U: np.ndarray) -> np.ndarray:
+        """Unit area-weighted vertex normals of the active coordinates ``U``."""
+        F = self.topology.F
+        if self.all_active:
+            full = U
+        else:
+            full = np.zeros((self.n_vertices, 3))
+            full[self.active] = U
+        v0 = full[F[:, 0]]
+        C = np.cross(full[F[:, 1]] - v0, full[F[:, 2]] - v0)
+        N = self.restrict(self.topology.vertex_faces @ C)
+        norm = np.linalg.norm(N, axis=1, keepdims=True)
+        return np.divide(N, norm, out=np.zeros_like(N), where=norm > 0)
+
+
+def _sorted_median(X: np.ndarray) -> np.ndarray:
+    k = X.shape[1]
+    if k % 2:
+        return X[:, k // 2].copy()
+    return 0.5 * (X[:, k // 2 - 1] + X[:, k // 2])
+
+
+def bandwidth(graph: KernelGraph, lengths: np.ndarray, rule: str = "paper-sum") -> float:
+    """Kernel bandwidth ``h`` from the current edge lengths.
+
+    Parameters
+    ----------
+    graph : KernelGraph
+    lengths : numpy.ndarray, shape (E,)
+        Edge lengths of the current estimate (:meth:`KernelGraph.edge_lengths`).
+    rule : {'paper-sum', 'mean', 'median', 'mean-edge'}
+        See :data:`BANDWIDTH_RULES`.  ``paper-sum`` is Eq. 17 as printed.
+
+    Returns
+    -------
+    float
+        ``h >= 0``; 0 when there is no edge.
+    """
+    if rule not in BANDWIDTH_RULES:
+        raise ValueError(f"bandwidth rule must be one of {', '.join(BANDWIDTH_RULES)}, got {rule!r}")
+    if graph.n_edges == 0:
+        return 0.0
+    if rule == "mean-edge":
+        return float(lengths.mean())
+    mad = graph.vertex_mad(lengths)
+    if rule == "paper-sum":
+        return MAD_SCALE * float(mad.sum())
+    if rule == "mean":
+        return MAD_SCALE * float(mad.mean())
+    return MAD_SCALE * float(np.median(mad))
+
+
+def edge_similarity(
+    graph: KernelGraph,
+    U: np.ndarray,
+    h: float,
+    *,
+    lengths: np.ndarray | None = None,
+    kernel: str = "position",
+    normal_sigma: float = 0.5,
+) -> np.ndarray:
+    """Gaussian similarity ``s_e`` of every edge (Eq. 10), symmetric by construction.
+
+    Parameters
+    ----------
+    graph : KernelGraph
+    U : numpy.ndarray, shape (n, 3)
+        Current estimate on the active vertices.
+    h : float
+        Bandwidth.  ``h = 0`` is the limit ``h -> 0``: 1 for zero-length edges, 0 else.
+    lengths : numpy.ndarray, optional
+        Edge lengths of ``U`` if already computed.
+    kernel : {'position', 'position-normal'}
+        ``position-normal`` multiplies by ``exp(-|n_i - n_j|^2 / (2 normal_sigma^2))``
+        with ``n`` the unit vertex normals of ``U`` (an extension, not in the paper).
+    normal_sigma : float
+        Width of the normal term.
+
+    Returns
+    -------
+    numpy.ndarray, shape (E,)
+        Values in ``[0, 1]``.  Since ``s_ij = s_ji``, ``K = (S + S^T) / 2 = S`` (Eq. 11).
+    """
+    if kernel not in KERNELS:
+        raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
+    if lengths is None:
+        lengths = graph.edge_lengths(U)
+    if h > 0 and np.isfinite(h):
+        z = lengths / h
+        s = np.exp(-0.5 * z * z)
+    elif h > 0:  # infinite bandwidth
+        s = np.ones_like(lengths)
+    else:
+        s = (lengths == 0).astype(np.float64)
+    if kernel == "position-normal":
+        N = graph.vertex_normals(U)
+        dn = N[graph.edges[:, 0]] - N[graph.edges[:, 1]]
+        q = np.einsum("ij,ij->i", dn, dn) / (2.0 * normal_sigma**2)
+        s *= np.exp(-q)
+    return s

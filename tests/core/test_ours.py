@@ -1,0 +1,359 @@
+"""Method ``ours``: the maths of Algorithm 1, its solvers and its robustness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import scipy.sparse as sp
+from conftest import cube, grid_plane, icosphere
+
+from denoise import Topology, add_noise, get_method
+from denoise.balancing import knight_ruiz, sinkhorn_knopp
+from denoise.kernel import KernelGraph, bandwidth
+from denoise.method import PAPER, PRESETS, OursSolver, denoise
+from denoise.solve import cg
+
+RNG_SEED = 20240611
+
+
+def noisy_sphere(sub=2, level=0.4, seed=3):
+    V, F = icosphere(sub)
+    return V, add_noise(V, F, level, model="gaussian", seed=seed), F
+
+
+def operators(V, F, **params):
+    solver = OursSolver(F, len(V))
+    return solver, solver.operators(solver.graph.restrict(V), **params)
+
+
+# ------------------------------------------------------------ operator properties
+@pytest.mark.parametrize("params", [
+    {},
+    {"bandwidth_rule": "mean-edge"},
+    {"bandwidth_rule": "mean", "self_loops": False},
+    {"bandwidth_rule": "median", "kernel": "position-normal", "normal_sigma": 0.3},
+])
+def test_W_symmetric_doubly_stochastic_and_L_psd(params):
+    _, N, F = noisy_sphere()
+    _, ops = operators(N, F, **params)
+    W = ops.W.toarray()
+    assert ops.balance_info.converged
+    assert np.abs(W - W.T).max() < 1e-14
+    assert np.abs(W.sum(axis=1) - 1).max() <= 1.01e-10
+    assert np.abs(W.sum(axis=0) - 1).max() <= 1.01e-10
+    assert W.min() >= 0
+    L = np.eye(len(W)) - W
+    assert np.abs(L @ np.ones(len(W))).max() <= 1.01e-10
+    assert np.linalg.eigvalsh(L).min() > -1e-9
+    # the kernel really depends on the geometry in these settings (the test can fail)
+    if params.get("bandwidth_rule") == "mean-edge":
+        assert np.ptp(ops.s) > 0.05
+
+
+def test_paper_kernel_values():
+    _, N, F = noisy_sphere()
+    solver, ops = operators(N, F, **PAPER)
+    g = solver.graph
+    lengths = np.linalg.norm(N[g.edges[:, 0]] - N[g.edges[:, 1]], axis=1)
+    # Eq. 17 by a loop over vertices (the reference), METHOD.md's reading
+    mads = []
+    for i in range(len(N)):
+        nb = np.flatnonzero((g.edges == i).any(axis=1))
+        x = lengths[nb]
+        mads.append(np.median(np.abs(x - np.median(x))))
+    h = 1.4826 * np.sum(mads)
+    assert ops.h == pytest.approx(h, rel=1e-12)
+    assert bandwidth(g, lengths, "mean") == pytest.approx(1.4826 * np.mean(mads), rel=1e-12)
+    assert bandwidth(g, lengths, "median") == pytest.approx(1.4826 * np.median(mads), rel=1e-12)
+    assert bandwidth(g, lengths, "mean-edge") == pytest.approx(lengths.mean(), rel=1e-12)
+    np.testing.assert_allclose(ops.s, np.exp(-(lengths**2) / (2 * h * h)), rtol=1e-14)
+    K = ops.K.toarray()
+    np.testing.assert_array_equal(np.diag(K), 1.0)
+    d = K.sum(axis=1) - 1.0
+    assert ops.alpha == pytest.approx(1 / d.min(), rel=1e-12)
+    assert ops.beta == pytest.approx(1 / d.max(), rel=1e-12)
+
+
+# ------------------------------------------------------------------- balancing
+def random_symmetric(n, density, seed, diag=True):
+    rng = np.random.default_rng(seed)
+    A = sp.random(n, n, density=density, random_state=rng, format="csr")
+    A = A + A.T
+    if diag:
+        A = A + sp.eye(n)
+    return A.tocsr()
+
+
+@pytest.mark.parametrize("solver", [knight_ruiz, sinkhorn_knopp])
+@pytest.mark.parametrize("tol", [1e-6, 1e-10])
+def test_balancing_stopping_rule(solver, tol):
+    K = random_symmetric(300, 0.02, RNG_SEED)
+    history = []
+    x, info = solver(K, tol=tol, callback=lambda x, r: history.append(r))
+    res = np.abs(x * (K @ x) - 1).max()
+    assert info.converged and res <= tol and info.residual == pytest.approx(res)
+    assert len(history) == info.iterations
+    assert all(r > tol for r in history[:-1])  # stopped at the first iterate that meets it
+    assert np.all(x > 0)
+
+
+def test_balancers_agree_and_warm_start():
+    K = random_symmetric(200, 0.03, RNG_SEED + 1)
+    x1, i1 = knight_ruiz(K, tol=1e-12)
+    x2, i2 = sinkhorn_knopp(K, tol=1e-12)
+    np.testing.assert_allclose(x1, x2, rtol=1e-9)
+    x3, i3 = knight_ruiz(K, x0=x1, tol=1e-10)
+    assert i3.iterations == 0 and i3.matvecs < i1.matvecs
+
+
+def test_balancing_zero_rows():
+    K = sp.csr_matrix(np.array([[1.0, 0.5, 0], [0.5, 1.0, 0], [0, 0, 0]]))
+    x, info = knight_ruiz(K)
+    assert info.zero_rows == 1 and x[2] == 0 and info.converged
+
+
+def test_balancing_maxiter_reports_not_converged():
+    K = random_symmetric(200, 0.03, RNG_SEED + 2)
+    x, info = sinkhorn_knopp(K, tol=1e-14, maxiter=3)
+    assert info.iterations == 3 and not info.converged and np.isfinite(x).all()
+
+
+# ------------------------------------------------------------------------- CG
+def test_cg_matches_direct_solve_and_meets_bound():
+    rng = np.random.default_rng(RNG_SEED)
+    n = 120
+    M = rng.standard_normal((n, n))
+    A = M @ M.T / n + np.eye(n)
+    B = rng.standard_normal((n, 3)) * [1.0, 1e3, 1e-3]
+    for rtol in (1e-4, 1e-10):
+        steps: list[np.ndarray] = []
+        X, info = cg(A, B, rtol=rtol, callback=lambda X, out=steps: out.append(X.copy()))
+        assert info.converged
+        rel = np.linalg.norm(B - A @ X, axis=0) / np.linalg.norm(B, axis=0)
+        assert np.all(rel <= rtol * 1.0001)
+        np.testing.assert_allclose(info.residual, rel, rtol=1e-6)
+        # not a single iteration more than the rule needs
+        prev = steps[-2]
+        rel_prev = np.linalg.norm(B - A @ prev, axis=0) / np.linalg.norm(B, axis=0)
+        assert rel_prev.max() > rtol
+    np.testing.assert_allclose(X, np.linalg.solve(A, B), rtol=1e-7, atol=1e-12)
+    x1, _ = cg(A, B[:, 1], rtol=1e-10)
+    assert x1.shape == (n,)
+    np.testing.assert_allclose(x1, X[:, 1], rtol=1e-6)
+
+
+def test_cg_initial_guess_and_maxiter():
+    rng = np.random.default_rng(RNG_SEED + 3)
+    A = sp.diags(rng.uniform(1, 5, 50)).tocsr()
+    B = rng.standard_normal((50, 3))
+    X = np.linalg.solve(A.toarray(), B)
+    x0 = X.copy()
+    Y, info = cg(A, B, x0, rtol=1e-10)
+    assert info.iterations == 0 and np.array_equal(Y, X) and Y is not x0
+    _, info = cg(A, B, rtol=1e-14, maxiter=2)
+    assert info.iterations == 2 and not info.converged
+
+
+def test_cg_residual_bound_in_the_method():
+    _, N, F = noisy_sphere()
+    for tol in (1e-6, 1e-10):
+        _, info = denoise(N, F, cg_tol=tol, rhs="previous", beta=2.0)
+        for rec in info["records"]:
+            assert rec["cg_converged"] and rec["cg_residual"] <= tol * 1.0001
+            assert rec["sinkhorn_converged"] and rec["sinkhorn_residual"] <= 1e-10
+
+
+# --------------------------------------------------------- dense reference
+def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=True,
+                    alpha=None, beta=None):
+    """Algorithm 1 with dense numpy arrays, a loop per vertex and a direct solve."""
+    n = len(V)
+    Adj = np.zeros((n, n), bool)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        Adj[F[:, a], F[:, b]] = Adj[F[:, b], F[:, a]] = True
+    np.fill_diagonal(Adj, False)
+    v = V.copy()
+    u = V.copy()
+    for _ in range(iters):
+        D = np.linalg.norm(u[:, None] - u[None], axis=2)
+        mads = np.array([np.median(np.abs(D[i, Adj[i]] - np.median(D[i, Adj[i]])))
+                         for i in range(n)])
+        h = {"paper-sum": 1.4826 * mads.sum(), "mean": 1.4826 * mads.mean(),
+             "mean-edge": D[np.triu(Adj)].mean()}[rule]
+        S = np.where(Adj, np.exp(-(D**2) / (2 * h * h)), 0.0)
+        K = (S + S.T) / 2 + (np.eye(n) if self_loops else 0)
+        x = np.ones(n)
+        for _ in range(100000):  # plain symmetric Sinkhorn to machine precision
+            x = np.sqrt(x / (K @ x))
+            if np.abs(x * (K @ x) - 1).max() < 1e-14:
+                break
+        W = x[:, None] * K * x[None]
+        L = np.eye(n) - W
+        d = S.sum(axis=1)
+        a = 1 / d.min() if alpha is None else alpha
+        b = 1 / d.max() if beta is None else beta
+        base = v if rhs == "input" else u
+        u = np.linalg.solve(np.eye(n) + (a + b) * L, (np.eye(n) + a * L) @ base)
+    return u
+
+
+@pytest.mark.parametrize("params", [
+    dict(iters=5),
+    dict(iters=3, rule="mean-edge", rhs="previous"),
+    dict(iters=2, rule="mean", self_loops=False, alpha=0.5, beta=3.0),
+])
+def test_sparse_equals_dense_reference(params):
+    V, N, F = noisy_sphere(sub=1, level=0.5, seed=7)
+    ref = dense_reference(N, F, **params)
+    U, info = denoise(
+        N, F, outer_iterations=params["iters"], bandwidth_rule=params.get("rule", "paper-sum"),
+        rhs=params.get("rhs", "input"), self_loops=params.get("self_loops", True),
+        alpha=params.get("alpha"), beta=params.get("beta"), cg_tol=1e-13, sinkhorn_tol=1e-13)
+    assert np.abs(U - N).max() > 1e-3  # it moved (the comparison means something)
+    np.testing.assert_allclose(U, ref, atol=1e-9 * np.abs(N).max())
+
+
+# -------------------------------------------------------------- invariances
+PRESET_CASES = ["paper", "default", {"rhs": "previous", "bandwidth_rule": "mean-edge", "beta": 3.0}]
+
+
+def run_case(V, F, case):
+    if isinstance(case, str):
+        return denoise(V, F, preset=case)[0]
+    return denoise(V, F, preset="paper", **case)[0]
+
+
+@pytest.mark.parametrize("case", PRESET_CASES, ids=str)
+def test_vertex_permutation_invariance(case):
+    _, N, F = noisy_sphere()
+    rng = np.random.default_rng(RNG_SEED)
+    perm = rng.permutation(len(N))
+    inv = np.argsort(perm)
+    U = run_case(N, F, case)
+    Up = run_case(N[perm], inv[F], case)
+    np.testing.assert_allclose(Up, U[perm], atol=1e-9)
+
+
+@pytest.mark.parametrize("case", PRESET_CASES, ids=str)
+def test_rigid_invariance_and_scale_equivariance(case):
+    _, N, F = noisy_sphere()
+    rng = np.random.default_rng(RNG_SEED + 5)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    t = np.array([3.0, -2.0, 5.0])
+    U = run_case(N, F, case)
+    Ur = run_case(N @ Q.T + t, F, case)
+    np.testing.assert_allclose(Ur, U @ Q.T + t, atol=1e-8)
+    scale = 37.5
+    Us = run_case(N * scale, F, case)
+    np.testing.assert_allclose(Us, U * scale, atol=1e-8 * scale)
+
+
+def test_paper_fixed_point_ten_equals_five():
+    _, N, F = noisy_sphere(sub=3)
+    U5, i5 = denoise(N, F, preset="paper")
+    U10, i10 = denoise(N, F, preset="paper", outer_iterations=10)
+    assert i5["iterations"] == 5 and i10["iterations"] == 10
+    assert np.abs(U5 - N).max() > 1e-3
+    np.testing.assert_allclose(U10, U5, atol=1e-9)
+    # rhs='previous' has no such fixed point: it keeps smoothing
+    P5, _ = denoise(N, F, preset="paper", rhs="previous")
+    P10, _ = denoise(N, F, preset="paper", rhs="previous", outer_iterations=10)
+    assert np.abs(P10 - P5).max() > 1e-3
+
+
+# ----------------------------------------------------------------- robustness
+def awkward_mesh():
+    """Two components (closed sphere + open plane), isolated vertices, a valence-2
+    vertex, duplicate and degenerate faces."""
+    Vs, Fs = icosphere(1)
+    Vp, Fp = grid_plane(5)
+    Vp = Vp + [3.0, 0, 0]
+    V = np.concatenate([Vs, Vp, [[9.0, 9, 9], [8.0, 8, 8]]])
+    iso = [len(Vs) + len(Vp), len(Vs) + len(Vp) + 1]
+    F = np.concatenate([Fs, Fp + len(Vs)])
+    # a valence-2 vertex: one triangle hanging off a plane boundary edge
+    c0, c1 = len(Vs), len(Vs) + 1
+    tip = len(V)
+    V = np.concatenate([V, [[3.1, -0.3, 0.0]]])
+    F = np.concatenate([F, [[c1, c0, tip]], Fs[:3], [[0, 0, 1]]])  # duplicates, degenerate
+    return V, F.astype(np.int64), iso, tip
+
+
+@pytest.mark.parametrize("params", [
+    {"preset": "paper"},
+    {"preset": "default"},
+    {"preset": "paper", "self_loops": False},
+    {"preset": "paper", "rhs": "previous", "bandwidth_rule": "mean-edge", "beta": 5.0},
+    {"preset": "paper", "kernel": "position-normal", "bandwidth_rule": "median"},
+    {"preset": "paper", "balancing": "sinkhorn"},
+])
+def test_awkward_mesh_is_handled(params):
+    V, F, iso, tip = awkward_mesh()
+    topo = Topology(F, len(V))
+    assert topo.valence[tip] == 2 and topo.n_components == 4
+    N = add_noise(V, F, 0.3, model="gaussian", seed=11)
+    N[iso] = V[iso]
+    before = N.copy()
+    U, info = denoise(N, F, **params)
+    assert np.array_equal(N, before)  # input untouched
+    assert np.isfinite(U).all()
+    np.testing.assert_array_equal(U[iso], N[iso])  # isolated vertices stay
+    assert np.abs(U - N).max() > 0
+    assert all(r["sinkhorn_converged"] for r in info["records"])
+
+
+def test_flat_grid_zero_mad_bandwidth():
+    # interior vertices of a regular grid have MAD 0; boundary ones do not
+    V, F = grid_plane(12)
+    U, info = denoise(V, F, preset="paper", bandwidth_rule="median")
+    assert info["records"][0]["h"] < 1e-12  # 0 up to rounding of linspace
+    assert np.isfinite(U).all()
+    np.testing.assert_allclose(U, V, atol=1e-12)  # h~0: all weights 0, W = I, no motion
+
+
+def test_all_zero_weights_without_self_loops():
+    V, F = grid_plane(6)
+    U, info = denoise(V, F, preset="paper", bandwidth=1e-6, self_loops=False)
+    assert np.isfinite(U).all() and info["records"][0]["zero_rows"] == len(V)
+    np.testing.assert_allclose(U, V)
+
+
+def test_cube_is_denoised_by_default():
+    V, F = cube(8)
+    N = add_noise(V, F, 0.3, seed=2)
+    U, _ = denoise(N, F, preset="default")
+    assert np.isfinite(U).all()
+
+
+# --------------------------------------------------------------- registry, API
+def test_registry_presets_and_options():
+    m = get_method("ours")
+    assert {"paper", "default"} <= set(m.presets)
+    names = {p.name for p in m.params}
+    assert {"self_loops", "bandwidth_rule", "bandwidth", "bandwidth_scale", "rhs", "alpha",
+            "beta", "outer_iterations", "sinkhorn_tol", "sinkhorn_maxiter", "cg_tol",
+            "cg_maxiter"} <= names
+    assert set(m.param("bandwidth_rule").choices) == {"paper-sum", "mean", "median", "mean-edge"}
+    assert set(m.param("rhs").choices) == {"input", "previous"}
+    paper = m.resolve("paper")
+    assert paper == {**paper, **PAPER}
+    assert PRESETS["paper"]["alpha"] is None and PRESETS["paper"]["beta"] is None
+
+
+def test_registry_run_generator_and_shared_precompute():
+    V, N, F = noisy_sphere()
+    m = get_method("ours")
+    topo = Topology(F, len(N))
+    res = m.run(N, F, preset="paper", topology=topo)
+    U, _ = denoise(N, F, preset="paper")
+    np.testing.assert_allclose(res.U, U, atol=1e-12)
+    assert len(res.info["records"]) == 5
+    assert KernelGraph.for_topology(topo) is KernelGraph.for_topology(topo)
+    gen = m.steps(N, F, preset="paper", topology=topo, outer_iterations=50)
+    first = next(gen)
+    assert first.iteration == 1
+    gen.close()  # stopping between steps works
+    rec = res.info["records"][0]
+    for key in ("h", "alpha", "beta", "sinkhorn_iterations", "sinkhorn_residual",
+                "cg_iterations", "cg_residual", "seconds"):
+        assert key in rec

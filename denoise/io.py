@@ -213,8 +213,8 @@ def _read_ply(data: bytes, path: Path):
         if axis not in prop_names:
             raise MeshError(f"vertex element has no property {axis!r}")
     if fmt == "ascii":
-        return _read_ply_ascii(body, elements)
-    return _read_ply_binary(body, elements, "<" if fmt == "binary_little_endian" else ">")
+        return _read_ply_ascii(body, elements, path)
+    return _read_ply_binary(body, elements, "<" if fmt == "binary_little_endian" else ">", path)
 
 
 def _face_list_prop(element: dict) -> int:
@@ -224,7 +224,7 @@ def _face_list_prop(element: dict) -> int:
     raise MeshError("face element has no vertex_indices list")
 
 
-def _read_ply_ascii(body: bytes, elements: list[dict]):
+def _read_ply_ascii(body: bytes, elements: list[dict], path: Path):
     lines = body.decode("ascii", errors="strict").splitlines()
     lines = [ln for ln in lines if ln.strip()]
     pos = 0
@@ -269,10 +269,10 @@ def _read_ply_ascii(body: bytes, elements: list[dict]):
             polys = parsed
     if V is None:
         raise MeshError("no vertex data")
-    return V, _triangulate(polys, Path("ply")) if isinstance(polys, list) else polys
+    return V, _triangulate(polys, path) if isinstance(polys, list) else polys
 
 
-def _read_ply_binary(body: bytes, elements: list[dict], order: str):
+def _read_ply_binary(body: bytes, elements: list[dict], order: str, path: Path):
     pos = 0
     V = None
     F = np.zeros((0, 3), np.int64)
@@ -317,7 +317,7 @@ def _read_ply_binary(body: bytes, elements: list[dict], order: str):
                 raise MeshError(f"truncated or bad face {j} of {m} (declares {count} indices)")
             polys.append(np.frombuffer(body, idt, count, pos).astype(np.int64).tolist())
             pos += count * idt.itemsize
-        F = _triangulate(polys, Path("ply"))
+        F = _triangulate(polys, path)
     if V is None:
         raise MeshError("no vertex data")
     return V, F

@@ -1,0 +1,71 @@
+"""Exports: PNG screenshots, the metric CSV and denoised meshes, all written atomically."""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from denoise.io import WRITE_FORMATS, atomic_write, write_mesh
+from denoise.mesh import MeshError
+from denoise.pipeline import write_csv
+
+__all__ = ["write_png", "write_metrics_csv", "write_meshes", "mesh_filename"]
+
+
+def write_png(path, image: np.ndarray, *, protect: Iterable = ()) -> Path:
+    """Write an RGB or RGBA ``uint8`` image as PNG; the file appears only when complete.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        Destination; must end in ``.png``.
+    image : numpy.ndarray, shape (h, w, 3 or 4)
+    protect : iterable of paths
+        Files that must not be overwritten (the input mesh).
+    """
+    from PIL import Image
+
+    dest = Path(path)
+    if dest.suffix.lower() != ".png":
+        raise MeshError(f"{dest}: a screenshot is written as .png")
+    img = np.ascontiguousarray(image, dtype=np.uint8)
+    if img.ndim != 3 or img.shape[2] not in (3, 4):
+        raise MeshError(f"image should have shape (h, w, 3 or 4), shape is {img.shape}")
+    with atomic_write(dest, protect=protect, mode="wb") as fh:
+        Image.fromarray(img).save(fh, format="PNG")
+    return dest
+
+
+def write_metrics_csv(path, rows: Iterable[Mapping], *, protect: Iterable = ()) -> Path:
+    """The metric table as CSV with the CLI's columns (:func:`denoise.pipeline.write_csv`)."""
+    return write_csv(path, list(rows), protect=protect)
+
+
+def mesh_filename(model: str, method: str, preset: str, ext: str = ".ply") -> str:
+    """``<model>_<method>_<preset><ext>``, safe for every file system."""
+    stem = f"{model}_{method}_{preset}"
+    safe = "".join(c if c.isalnum() or c in "-_." else "_" for c in stem)
+    return safe + ext
+
+
+def write_meshes(folder, model: str, results: Iterable[tuple[str, str, np.ndarray]],
+                 F: np.ndarray, *, ext: str = ".ply", protect: Iterable = ()) -> list[Path]:
+    """Write each ``(method, preset, U)`` as ``<model>_<method>_<preset><ext>`` in ``folder``.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files written.
+    """
+    folder = Path(folder)
+    if ext.lower() not in WRITE_FORMATS:
+        raise MeshError(f"unsupported mesh format {ext!r}; choose from {', '.join(WRITE_FORMATS)}")
+    if not folder.is_dir():
+        raise MeshError(f"{folder}: not a folder")
+    out = []
+    for method, preset, U in results:
+        dest = folder / mesh_filename(model, method, preset, ext)
+        out.append(write_mesh(dest, U, F, protect=protect))
+    return out

@@ -1,0 +1,429 @@
+"""Control panels: noise, one panel per method slot (generated from the registry), colouring.
+
+A method panel has one editor per :class:`denoise.registry.Param`: a labelled slider
+spanning the parameter's range (log-spaced travel for ``scale='log'``), a check box for
+``bool``, a combo box for ``choice``, and an *auto* box for optional parameters.  No
+parameter name or range is written here.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+from PySide6.QtCore import Qt, Signal
+from PySide6.QtGui import QValidator
+from PySide6.QtWidgets import (
+    QCheckBox,
+    QComboBox,
+    QDoubleSpinBox,
+    QFormLayout,
+    QGroupBox,
+    QHBoxLayout,
+    QLabel,
+    QPlainTextEdit,
+    QPushButton,
+    QSpinBox,
+    QVBoxLayout,
+    QWidget,
+)
+from superqt import QDoubleSlider, QLabeledDoubleSlider, QLabeledSlider
+
+from denoise.noise import NOISE_MODELS
+from denoise.registry import Param
+
+from .state import COLOR_MODES, COLORMAPS, NOISE_MAX, NoiseSettings, Slot
+
+__all__ = ["ColorPanel", "MethodPanel", "NoisePanel", "ParamEditor", "ReportPanel", "make_editor"]
+
+# Slider positions per decade on a log scale.
+_LOG_STEPS = 200
+
+
+class SciSpinBox(QDoubleSpinBox):
+    """A spin box that shows four significant digits (``1e-10``, ``0.35``, ``120``)."""
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.setDecimals(30)  # internal rounding only; the text is formatted below
+        self.setStepType(QDoubleSpinBox.StepType.AdaptiveDecimalStepType)
+
+    def textFromValue(self, value: float) -> str:  # noqa: N802 - Qt API
+        return f"{value:.4g}"
+
+    def valueFromText(self, text: str) -> float:  # noqa: N802 - Qt API
+        try:
+            return float(text)
+        except ValueError:
+            return self.value()
+
+    def validate(self, text: str, pos: int):
+        try:
+            v = float(text)
+        except ValueError:
+            return QValidator.State.Intermediate, text, pos
+        ok = self.minimum() <= v <= self.maximum()
+        return (QValidator.State.Acceptable if ok else QValidator.State.Intermediate), text, pos
+
+    def stepBy(self, steps: int) -> None:  # noqa: N802 - Qt API
+        # One step is a tenth of a decade, matching the log slider; whole numbers move by 1 at least.
+        v = self.value()
+        new = v * 10 ** (0.1 * steps)
+        if self.decimals() == 0:
+            new = max(round(new), v + 1) if steps > 0 else min(round(new), v - 1)
+        self.setValue(min(max(new, self.minimum()), self.maximum()))
+
+
+def _decimals(low: float, high: float) -> int:
+    """Decimals that resolve about a thousandth of the span."""
+    span = max(high - low, 1e-12)
+    return max(0, min(8, 3 - int(math.floor(math.log10(span)))))
+
+
+class ParamEditor(QWidget):
+    """Editor of one registry parameter; emits :attr:`changed` with a valid value.
+
+    Parameters
+    ----------
+    param : Param
+    parent : QWidget, optional
+    """
+
+    changed = Signal(object)
+
+    def __init__(self, param: Param, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.param = param
+        self._quiet = False
+        row = QHBoxLayout(self)
+        row.setContentsMargins(0, 0, 0, 0)
+        self.auto: QCheckBox | None = None
+        self.slider = None
+        self.spin: SciSpinBox | None = None
+        self.check: QCheckBox | None = None
+        self.combo: QComboBox | None = None
+        p = param
+        if p.kind == "bool":
+            self.check = QCheckBox(self)
+            self.check.toggled.connect(self._emit)
+            row.addWidget(self.check)
+        elif p.kind == "choice":
+            self.combo = QComboBox(self)
+            self.combo.addItems(list(p.choices))
+            self.combo.currentTextChanged.connect(self._emit)
+            row.addWidget(self.combo)
+        elif p.kind == "int" and p.scale == "linear":
+            self.slider = QLabeledSlider(Qt.Orientation.Horizontal, self)
+            self.slider.setRange(int(p.low), int(p.high))
+            self.slider.valueChanged.connect(self._emit)
+            row.addWidget(self.slider)
+        elif p.scale == "linear":
+            self.slider = QLabeledDoubleSlider(Qt.Orientation.Horizontal, self)
+            self.slider.setRange(float(p.low), float(p.high))
+            self.slider.setDecimals(_decimals(p.low, p.high))
+            self.slider.valueChanged.connect(self._emit)
+            row.addWidget(self.slider)
+        else:  # log scale: the slider moves the exponent, the spin box shows the value
+            self.slider = QDoubleSlider(Qt.Orientation.Horizontal, self)
+            lo, hi = math.log10(p.low), math.log10(p.high)
+            self.slider.setRange(lo, hi)
+            self.slider.setSingleStep((hi - lo) / max(1, round(_LOG_STEPS * (hi - lo))))
+            self.spin = SciSpinBox(self)
+            self.spin.setRange(float(p.low), float(p.high))
+            self.spin.setKeyboardTracking(False)
+            if p.kind == "int":
+                self.spin.setDecimals(0)
+            self.slider.valueChanged.connect(self._from_log_slider)
+            self.spin.valueChanged.connect(self._from_spin)
+            row.addWidget(self.slider, 1)
+            row.addWidget(self.spin)
+        if p.optional:
+            self.auto = QCheckBox("auto", self)
+            self.auto.setToolTip("derive the value automatically")
+            self.auto.toggled.connect(self._auto_toggled)
+            row.addWidget(self.auto)
+        if p.kind in ("float", "int"):
+            # Mid-range start, the explicit value of an optional parameter left on auto.
+            mid = math.sqrt(p.low * p.high) if p.scale == "log" else (p.low + p.high) / 2
+            self.set_value(int(round(mid)) if p.kind == "int" else mid)
+        self.setToolTip(f"{p.describe()}\n{p.help}".strip())
+
+    # ------------------------------------------------------------- values
+    def value(self) -> Any:
+        """The current value, valid for the parameter (``None`` when *auto*)."""
+        p = self.param
+        if self.auto is not None and self.auto.isChecked():
+            return None
+        if self.check is not None:
+            return self.check.isChecked()
+        if self.combo is not None:
+            return self.combo.currentText()
+        if self.spin is not None:
+            v = self.spin.value()
+        else:
+            v = self.slider.value()
+        v = min(max(float(v), float(p.low)), float(p.high))
+        return int(round(v)) if p.kind == "int" else v
+
+    def set_value(self, value: Any) -> None:
+        """Show ``value`` without emitting :attr:`changed`."""
+        self._quiet = True
+        try:
+            p = self.param
+            if self.auto is not None:
+                self.auto.setChecked(value is None)
+                self._set_enabled_parts(value is not None)
+            if value is None:
+                return
+            if self.check is not None:
+                self.check.setChecked(bool(value))
+            elif self.combo is not None:
+                self.combo.setCurrentText(str(value))
+            elif self.spin is not None:
+                self.spin.setValue(float(value))
+                self.slider.setValue(math.log10(max(float(value), p.low)))
+            else:
+                self.slider.setValue(value)
+        finally:
+            self._quiet = False
+
+    def _set_enabled_parts(self, on: bool) -> None:
+        for w in (self.slider, self.spin, self.check, self.combo):
+            if w is not None:
+                w.setEnabled(on)
+
+    # ------------------------------------------------------------- slots
+    def _emit(self, *_):
+        if not self._quiet:
+            self.changed.emit(self.value())
+
+    def _from_log_slider(self, exponent: float) -> None:
+        if self._quiet:
+            return
+        self._quiet = True
+        try:
+            self.spin.setValue(10.0 ** exponent)
+        finally:
+            self._quiet = False
+        self._emit()
+
+    def _from_spin(self, value: float) -> None:
+        if self._quiet:
+            return
+        self._quiet = True
+        try:
+            self.slider.setValue(math.log10(max(value, self.param.low)))
+        finally:
+            self._quiet = False
+        self._emit()
+
+    def _auto_toggled(self, on: bool) -> None:
+        self._set_enabled_parts(not on)
+        self._emit()
+
+
+def make_editor(param: Param, parent: QWidget | None = None) -> ParamEditor:
+    """The editor widget of a registry parameter."""
+    return ParamEditor(param, parent)
+
+
+class MethodPanel(QGroupBox):
+    """Controls of one slot: enable, preset, one editor per parameter, reset.
+
+    Signals
+    -------
+    edited(key)
+        A parameter or the preset changed (the slot is already updated).
+    toggled_slot(key, enabled)
+    """
+
+    edited = Signal(str)
+    toggled_slot = Signal(str, bool)
+
+    def __init__(self, slot: Slot, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.slot = slot
+        spec = slot.spec
+        self.setTitle(spec.label if slot.method != "none" else "Noisy input")
+        self.setToolTip(spec.summary)
+        self.setCheckable(True)
+        self.setChecked(slot.enabled)
+        self.toggled.connect(lambda on: self.toggled_slot.emit(self.slot.key, on))
+        form = QFormLayout(self)
+        form.setFieldGrowthPolicy(QFormLayout.FieldGrowthPolicy.AllNonFixedFieldsGrow)
+        top = QHBoxLayout()
+        self.preset = QComboBox(self)
+        self.preset.addItems(list(spec.presets))
+        self.preset.setCurrentText(slot.preset)
+        self.preset.currentTextChanged.connect(self._preset_changed)
+        self.reset_button = QPushButton("Reset", self)
+        self.reset_button.setToolTip("back to the preset's values")
+        self.reset_button.clicked.connect(self._reset)
+        top.addWidget(self.preset, 1)
+        top.addWidget(self.reset_button)
+        if spec.params or len(spec.presets) > 1:
+            form.addRow("preset", top)
+        self.editors: dict[str, ParamEditor] = {}
+        for p in spec.params:
+            ed = make_editor(p, self)
+            ed.changed.connect(lambda v, name=p.name: self._param_changed(name, v))
+            label = QLabel(p.name, self)
+            label.setToolTip(ed.toolTip())
+            form.addRow(label, ed)
+            self.editors[p.name] = ed
+        self.refresh()
+
+    def refresh(self) -> None:
+        """Show the slot's current values."""
+        values = self.slot.values()
+        self.preset.blockSignals(True)
+        self.preset.setCurrentText(self.slot.preset)
+        self.preset.blockSignals(False)
+        for name, ed in self.editors.items():
+            ed.set_value(values[name])
+
+    def _param_changed(self, name: str, value) -> None:
+        self.slot.set_value(name, value)
+        self.edited.emit(self.slot.key)
+
+    def _preset_changed(self, preset: str) -> None:
+        self.slot.set_preset(preset)
+        self.refresh()
+        self.edited.emit(self.slot.key)
+
+    def _reset(self) -> None:
+        self.slot.reset()
+        self.refresh()
+        self.edited.emit(self.slot.key)
+
+
+class NoisePanel(QGroupBox):
+    """Noise level (spin box and slider, quick 0.5 and 0.7), model and seed."""
+
+    changed = Signal(object)  # NoiseSettings
+
+    def __init__(self, noise: NoiseSettings, parent: QWidget | None = None):
+        super().__init__("Noise", parent)
+        self._quiet = False
+        form = QFormLayout(self)
+        self.level = QLabeledDoubleSlider(Qt.Orientation.Horizontal, self)
+        self.level.setRange(0.0, NOISE_MAX)
+        self.level.setDecimals(2)
+        self.level.setSingleStep(0.01)
+        self.level.setToolTip("standard deviation as a multiple of the mean edge length")
+        self.level.valueChanged.connect(self._emit)
+        form.addRow("level", self.level)
+        quick = QHBoxLayout()
+        self.quick_buttons = []
+        for v in (0.5, 0.7):
+            b = QPushButton(f"{v:g}", self)
+            b.clicked.connect(lambda _=False, v=v: self.level.setValue(v))
+            quick.addWidget(b)
+            self.quick_buttons.append(b)
+        form.addRow("quick", quick)
+        self.model = QComboBox(self)
+        for name, text in NOISE_MODELS.items():
+            self.model.addItem(name)
+            self.model.setItemData(self.model.count() - 1, text, Qt.ItemDataRole.ToolTipRole)
+        self.model.currentTextChanged.connect(self._emit)
+        form.addRow("model", self.model)
+        self.seed = QSpinBox(self)
+        self.seed.setRange(0, 2**31 - 1)
+        self.seed.setKeyboardTracking(False)
+        self.seed.valueChanged.connect(self._emit)
+        form.addRow("seed", self.seed)
+        self.set_noise(noise)
+
+    def noise(self) -> NoiseSettings:
+        return NoiseSettings(self.level.value(), self.model.currentText(), self.seed.value())
+
+    def set_noise(self, noise: NoiseSettings) -> None:
+        """Show ``noise`` without emitting :attr:`changed`."""
+        self._quiet = True
+        try:
+            self.level.setValue(noise.level)
+            self.model.setCurrentText(noise.model)
+            self.seed.setValue(noise.seed)
+        finally:
+            self._quiet = False
+
+    def _emit(self, *_):
+        if not self._quiet:
+            self.changed.emit(self.noise())
+
+
+class ColorPanel(QGroupBox):
+    """Surface colouring, colormap and the shared colour range (automatic or fixed)."""
+
+    changed = Signal()
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__("Colouring", parent)
+        form = QFormLayout(self)
+        self.mode = QComboBox(self)
+        for key, label in COLOR_MODES.items():
+            self.mode.addItem(label or "shaded", key)
+        self.mode.currentIndexChanged.connect(self.changed)
+        form.addRow("colour", self.mode)
+        self.cmap = QComboBox(self)
+        self.cmap.addItems(list(COLORMAPS))
+        self.cmap.currentTextChanged.connect(self.changed)
+        form.addRow("colormap", self.cmap)
+        self.auto = QCheckBox("automatic", self)
+        self.auto.setChecked(True)
+        self.auto.toggled.connect(self._auto_toggled)
+        form.addRow("range", self.auto)
+        rng = QHBoxLayout()
+        self.low = QDoubleSpinBox(self)
+        self.high = QDoubleSpinBox(self)
+        for s in (self.low, self.high):
+            s.setDecimals(4)
+            s.setRange(0.0, 1e9)
+            s.setStepType(QDoubleSpinBox.StepType.AdaptiveDecimalStepType)
+            s.setKeyboardTracking(False)
+            s.setEnabled(False)
+            s.valueChanged.connect(self._range_edited)
+            rng.addWidget(s)
+        form.addRow("min / max", rng)
+
+    def mode_key(self) -> str:
+        return self.mode.currentData()
+
+    def set_mode(self, key: str) -> None:
+        self.mode.setCurrentIndex(list(COLOR_MODES).index(key))
+
+    def user_clim(self) -> tuple[float, float] | None:
+        if self.auto.isChecked():
+            return None
+        return self.low.value(), self.high.value()
+
+    def show_clim(self, clim: tuple[float, float]) -> None:
+        """Display the range in force (automatic ranges update the boxes)."""
+        for s, v in ((self.low, clim[0]), (self.high, clim[1])):
+            s.blockSignals(True)
+            s.setValue(v)
+            s.blockSignals(False)
+
+    def _auto_toggled(self, on: bool) -> None:
+        self.low.setEnabled(not on)
+        self.high.setEnabled(not on)
+        self.changed.emit()
+
+    def _range_edited(self, *_):
+        if not self.auto.isChecked():
+            self.changed.emit()
+
+
+class ReportPanel(QWidget):
+    """Read-only mesh report (:func:`denoise.mesh.mesh_report`)."""
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__(parent)
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(4, 4, 4, 4)
+        self.text = QPlainTextEdit(self)
+        self.text.setReadOnly(True)
+        lay.addWidget(self.text)
+
+    def show_report(self, title: str, lines: list[str]) -> None:
+        self.text.setPlainText("\n".join([title, ""] + lines))

@@ -1,0 +1,410 @@
+"""The viewer's model: loaded mesh, noise, method slots, results. No Qt, no VTK.
+
+Everything the window shows is derived from a :class:`ViewerState`; the Qt side only
+edits it and draws it.  Numbers come from :mod:`denoise.pipeline`, the path the CLI
+uses, so the viewer's table equals ``carpal-denoise run`` for the same mesh, noise
+model, level and seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from denoise.geometry import Topology
+from denoise.mesh import MeshError, MeshReport, as_mesh, mesh_report
+from denoise.metrics import face_angle_error, vertex_distance
+from denoise.noise import NOISE_MODELS, add_noise
+from denoise.pipeline import Case, row_for
+from denoise.registry import Method, Result, all_methods, get_method
+
+__all__ = [
+    "COLOR_MODES",
+    "COLORMAPS",
+    "NOISE_MAX",
+    "MeshData",
+    "NoiseSettings",
+    "Slot",
+    "SlotResult",
+    "ViewerState",
+    "default_slots",
+    "grid_shape",
+    "load_mesh_data",
+    "make_case",
+    "measure",
+    "parse_method_spec",
+]
+
+#: Colouring of the surfaces: label and unit of the scalar bar (``None``: plain shading).
+COLOR_MODES = {
+    "shaded": None,
+    "angle": "normal angle error (deg)",
+    "distance": "distance to clean",
+}
+#: Perceptually uniform colormaps offered for the error colouring.
+COLORMAPS = ("viridis", "cividis", "magma", "inferno", "plasma")
+#: Noise levels are multiples of the mean edge length in ``[0, NOISE_MAX]``.
+NOISE_MAX = 1.5
+#: Presets that get a view of their own besides ``default`` (the paper's settings).
+EXTRA_PRESETS = ("paper",)
+#: Decimals kept of a noise level, so the GUI and the CLI pass the same float.
+NOISE_DECIMALS = 3
+
+
+@dataclass(frozen=True)
+class MeshData:
+    """A loaded clean mesh and what is computed once per mesh.
+
+    Attributes
+    ----------
+    path : pathlib.Path or None
+        Source file (``None`` for arrays).
+    model : str
+        Name used in tables and the CSV ``model`` column (the file stem).
+    V, F : numpy.ndarray
+        Clean vertices ``(n, 3)`` and faces ``(m, 3)``.
+    topology : Topology
+        Shared by every noise draw and method run on this mesh.
+    report : MeshReport
+    """
+
+    path: Path | None
+    model: str
+    V: np.ndarray
+    F: np.ndarray
+    topology: Topology
+    report: MeshReport
+
+
+def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> MeshData:
+    """Read a mesh file (or take arrays) and prepare it for the viewer.
+
+    Parameters
+    ----------
+    path : str or os.PathLike, optional
+        File to read with :func:`denoise.io.read_mesh`; the default bone when neither
+        ``path`` nor arrays are given.
+    V, F : array_like, optional
+        Arrays used instead of a file.
+    model : str, optional
+        Table name; the file stem by default.
+
+    Returns
+    -------
+    MeshData
+
+    Raises
+    ------
+    MeshError
+        The file cannot be read or does not hold a usable triangle mesh.
+    """
+    from denoise.io import default_mesh_path, read_mesh
+
+    if V is None:
+        path = Path(path) if path is not None else default_mesh_path()
+        V, F = read_mesh(path)
+    V, F = as_mesh(V, F)
+    topo = Topology(F, len(V))
+    report = mesh_report(V, F)
+    # Fill the topology's caches here (off the GUI thread) rather than in the first run.
+    topo.mean_edge_length(V)
+    _ = topo.adjacency, topo.edge_face_count
+    name = model or (Path(path).stem if path is not None else "mesh")
+    return MeshData(Path(path) if path is not None else None, name, V, F, topo, report)
+
+
+@dataclass(frozen=True)
+class NoiseSettings:
+    """How the noisy input is made from the clean mesh (see :func:`denoise.add_noise`)."""
+
+    level: float = 0.5
+    model: str = "normal"
+    seed: int = 0
+
+    def __post_init__(self):
+        level = round(float(self.level), NOISE_DECIMALS)
+        if not (0.0 <= level <= NOISE_MAX):
+            raise MeshError(f"noise level must lie in [0, {NOISE_MAX}], got {self.level}")
+        if self.model not in NOISE_MODELS:
+            raise MeshError(
+                f"unknown noise model {self.model!r}; choose from {', '.join(NOISE_MODELS)}"
+            )
+        object.__setattr__(self, "level", level)
+        object.__setattr__(self, "seed", int(self.seed))
+
+
+def make_case(mesh: MeshData, noise: NoiseSettings) -> Case:
+    """The pipeline case of ``mesh`` with ``noise``, reusing the mesh's topology.
+
+    Same noise call as :func:`denoise.pipeline.make_case`, so the same noisy vertices.
+    """
+    noisy = add_noise(mesh.V, mesh.F, noise.level, model=noise.model, seed=noise.seed,
+                      topology=mesh.topology)
+    return Case(mesh.model, mesh.F, noisy, mesh.V, noise.model, float(noise.level),
+                int(noise.seed), mesh.topology)
+
+
+@dataclass
+class Slot:
+    """One view and table row: a method with a preset and the user's parameter values.
+
+    Attributes
+    ----------
+    key : str
+        Stable identity (``"ours:paper"``), also the view's and the row's id.
+    method : str
+        Registered method name.
+    preset : str
+        Preset the values start from.
+    overrides : dict
+        Values the user changed away from the preset.
+    enabled : bool
+        Whether the slot is run and shown.
+    """
+
+    key: str
+    method: str
+    preset: str = "default"
+    overrides: dict = field(default_factory=dict)
+    enabled: bool = True
+
+    @property
+    def spec(self) -> Method:
+        return get_method(self.method)
+
+    def values(self) -> dict:
+        """Every parameter value as the run will use it."""
+        return self.spec.resolve(self.preset, self.overrides)
+
+    def set_value(self, name: str, value: Any) -> None:
+        """Set one parameter; a value equal to the preset's drops the override."""
+        spec = self.spec
+        value = spec.param(name).validate(value)
+        if spec.resolve(self.preset).get(name) == value:
+            self.overrides.pop(name, None)
+        else:
+            self.overrides[name] = value
+
+    def set_preset(self, preset: str) -> None:
+        """Switch preset and forget the user's values."""
+        self.spec.resolve(preset)
+        self.preset = preset
+        self.overrides = {}
+
+    def reset(self) -> None:
+        """Back to the preset's values."""
+        self.overrides = {}
+
+    def title(self) -> str:
+        """``method · preset`` as shown above the view."""
+        if self.method == "none":
+            return "noisy"
+        return f"{self.method} · {self.preset}"
+
+
+def default_slots(methods: Iterable[Method] | None = None) -> list[Slot]:
+    """The noisy input, then every registered method: its paper preset, then its default.
+
+    Generated from the registry, so a newly registered method gets a view unasked.
+    """
+    methods = list(all_methods() if methods is None else methods)
+    slots = []
+    for m in methods:
+        if m.name == "none":
+            slots.insert(0, Slot("noisy", "none"))
+            continue
+        for preset in EXTRA_PRESETS:
+            if preset in m.presets:
+                slots.append(Slot(f"{m.name}:{preset}", m.name, preset))
+        slots.append(Slot(f"{m.name}:default", m.name, "default"))
+    return slots
+
+
+def parse_method_spec(text: str, slots: Sequence[Slot]) -> set[str]:
+    """Slot keys named by ``--methods a,b:preset,c``.
+
+    ``name`` selects every slot of that method, ``name:preset`` one slot (made if the
+    preset has no slot yet).  The noisy input is always kept.
+
+    Raises
+    ------
+    MeshError
+        An unknown method or preset.
+    """
+    keys = {"noisy"}
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        name, _, preset = item.partition(":")
+        method = get_method(name)
+        if preset:
+            method.resolve(preset)
+            keys.add(f"{name}:{preset}")
+        else:
+            keys.update(s.key for s in slots if s.method == name)
+    return keys
+
+
+@dataclass
+class SlotResult:
+    """A finished run of one slot, measured against the clean mesh.
+
+    Attributes
+    ----------
+    key : str
+        The slot.
+    row : dict
+        The CSV row, as :func:`denoise.pipeline.row_for` makes it.
+    result : Result
+        The method's result (``U``, parameters, timing).
+    angle : numpy.ndarray (m,)
+        Per-face normal angle error against the clean mesh, degrees.
+    distance : numpy.ndarray (n,)
+        Per-vertex distance to the clean position, mesh units.
+    """
+
+    key: str
+    row: dict
+    result: Result
+    angle: np.ndarray
+    distance: np.ndarray
+
+    @property
+    def Eo(self) -> float:
+        return float(self.row["Eo_deg"])
+
+
+def measure(key: str, case: Case, result: Result) -> SlotResult:
+    """Measure a result on its case: the pipeline's CSV row and the per-element errors."""
+    row = row_for(case, result)
+    angle = face_angle_error(case.clean, result.U, case.F)
+    distance = vertex_distance(case.clean, result.U)
+    return SlotResult(key, row, result, angle, distance)
+
+
+def grid_shape(n: int, aspect: float = 16 / 9) -> tuple[int, int]:
+    """Rows and columns for ``n`` views in a window of width/height ``aspect``."""
+    n = max(int(n), 1)
+    cols = max(1, min(n, round(math.sqrt(n * aspect))))
+    rows = math.ceil(n / cols)
+    cols = math.ceil(n / rows)  # drop columns a full last row leaves empty
+    return rows, cols
+
+
+class ViewerState:
+    """Everything the viewer shows, editable without Qt.
+
+    Parameters
+    ----------
+    slots : list of Slot, optional
+        The method slots; :func:`default_slots` when not given.
+    noise : NoiseSettings, optional
+    """
+
+    def __init__(self, slots: list[Slot] | None = None, noise: NoiseSettings | None = None):
+        self.mesh: MeshData | None = None
+        self.noise = noise or NoiseSettings()
+        self.case: Case | None = None
+        self.slots: list[Slot] = slots if slots is not None else default_slots()
+        self.results: dict[str, SlotResult] = {}
+        self.color_mode = "angle"
+        self.cmap = COLORMAPS[0]
+        self.clim: tuple[float, float] | None = None  # None: automatic
+
+    # ------------------------------------------------------------- queries
+    def slot(self, key: str) -> Slot:
+        for s in self.slots:
+            if s.key == key:
+                return s
+        raise KeyError(key)
+
+    def ensure_slot(self, key: str) -> Slot:
+        """The slot ``key`` (``method:preset``), added when missing."""
+        try:
+            return self.slot(key)
+        except KeyError:
+            name, _, preset = key.partition(":")
+            slot = Slot(key, name, preset or "default")
+            slot.values()  # validate
+            self.slots.append(slot)
+            return slot
+
+    def enabled_slots(self) -> list[Slot]:
+        return [s for s in self.slots if s.enabled]
+
+    def view_keys(self) -> list[str]:
+        """Views in grid order: the clean mesh, then every enabled slot."""
+        return ["clean"] + [s.key for s in self.enabled_slots()]
+
+    def finished(self) -> bool:
+        """Every enabled slot has a result for the current case."""
+        return all(s.key in self.results for s in self.enabled_slots())
+
+    def rows(self) -> list[dict]:
+        """CSV rows of the finished enabled slots, in slot order."""
+        return [self.results[s.key].row for s in self.enabled_slots() if s.key in self.results]
+
+    def scalars(self, key: str) -> np.ndarray | None:
+        """Per-face angles or per-vertex distances of a view in the current colour mode."""
+        if self.color_mode == "shaded":
+            return None
+        if key == "clean":
+            if self.mesh is None:
+                return None
+            size = len(self.mesh.F) if self.color_mode == "angle" else len(self.mesh.V)
+            return np.zeros(size)
+        res = self.results.get(key)
+        if res is None:
+            return None
+        return res.angle if self.color_mode == "angle" else res.distance
+
+    def auto_clim(self) -> tuple[float, float]:
+        """One range for all views: 0 to the largest 98th percentile among them."""
+        top = 0.0
+        for key in self.view_keys():
+            s = self.scalars(key)
+            if s is not None and len(s):
+                top = max(top, float(np.percentile(s, 98)))
+        if not top > 0:
+            top = 1.0
+        return 0.0, top
+
+    def color_range(self) -> tuple[float, float]:
+        """The range in force: the user's, else :meth:`auto_clim`."""
+        return self.clim if self.clim is not None else self.auto_clim()
+
+    def view_title(self, key: str) -> str:
+        """Title of a view: method, preset and Eo when known."""
+        if key == "clean":
+            return "clean" if self.mesh is None else f"clean · {self.mesh.model}"
+        slot = self.slot(key)
+        res = self.results.get(key)
+        if res is None:
+            return f"{slot.title()} · running"
+        if math.isnan(res.Eo):
+            return slot.title()
+        return f"{slot.title()} · Eo {res.Eo:.2f}°"
+
+    # ------------------------------------------------------------- edits
+    def set_mesh(self, mesh: MeshData) -> None:
+        self.mesh = mesh
+        self.case = None
+        self.results.clear()
+
+    def set_noise(self, noise: NoiseSettings) -> None:
+        self.noise = noise
+        self.case = None
+        self.results.clear()
+
+    def set_case(self, case: Case) -> None:
+        self.case = case
+        self.results.clear()
+
+    def invalidate(self, key: str) -> None:
+        """Forget the result of one slot (its parameters changed)."""
+        self.results.pop(key, None)

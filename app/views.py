@@ -1,0 +1,263 @@
+"""The grid of linked 3D views: one ``QtInteractor`` with one subplot per view.
+
+All views share one camera (``link_views``) and one lookup table, so one colour range
+and one scalar bar hold for every view.  Only the GUI thread calls into this module.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pyvista as pv
+from PySide6.QtCore import Signal
+from PySide6.QtWidgets import QVBoxLayout, QWidget
+from pyvistaqt import QtInteractor
+
+from .state import COLOR_MODES, grid_shape
+
+__all__ = ["ComparisonGrid", "STANDARD_VIEWS"]
+
+BONE = "#e8dfcc"
+BACKGROUND = "#2b2b2e"
+#: Standard views: direction from the focal point to the camera, and the view-up.
+STANDARD_VIEWS = {
+    "+X": ((1, 0, 0), (0, 0, 1)),
+    "-X": ((-1, 0, 0), (0, 0, 1)),
+    "+Y": ((0, 1, 0), (0, 0, 1)),
+    "-Y": ((0, -1, 0), (0, 0, 1)),
+    "+Z": ((0, 0, 1), (0, 1, 0)),
+    "-Z": ((0, 0, -1), (0, 1, 0)),
+}
+# Array names on every view's PolyData.
+ANGLE, DISTANCE = "angle_deg", "distance"
+
+
+def _polydata(V: np.ndarray, F: np.ndarray) -> pv.PolyData:
+    mesh = pv.PolyData.from_regular_faces(np.array(V, dtype=np.float64), F)
+    mesh.cell_data[ANGLE] = np.zeros(len(F))
+    mesh.point_data[DISTANCE] = np.zeros(len(V))
+    return mesh
+
+
+class ComparisonGrid(QWidget):
+    """Linked views of one mesh in several states (clean, noisy, each method).
+
+    Parameters
+    ----------
+    parent : QWidget, optional
+    multi_samples : int
+        MSAA samples; 1 keeps software rendering (Mesa llvmpipe) fast.
+
+    Notes
+    -----
+    The interactor is rebuilt when the set of views changes (a pyvista plotter's
+    shape is fixed at construction); the camera is carried over.
+    """
+
+    rendered = Signal()
+
+    def __init__(self, parent: QWidget | None = None, *, multi_samples: int = 1):
+        super().__init__(parent)
+        self._layout = QVBoxLayout(self)
+        self._layout.setContentsMargins(0, 0, 0, 0)
+        self._multi_samples = multi_samples
+        self.plotter: QtInteractor | None = None
+        self.keys: list[str] = []
+        self.meshes: dict[str, pv.PolyData] = {}
+        self.actors: dict[str, pv.Actor] = {}
+        self.titles: dict[str, object] = {}
+        self.lut = pv.LookupTable(cmap="viridis")
+        self.lut.scalar_range = (0.0, 1.0)
+        self.scalar_bar = None
+        self.mode = "shaded"
+        self.wireframe = False
+        self.parallel = False
+        self._faces: np.ndarray | None = None
+        self._new_plotter((1, 1))
+
+    # ---------------------------------------------------------------- layout
+    def _new_plotter(self, shape: tuple[int, int]) -> None:
+        camera = None
+        if self.plotter is not None:
+            camera = self.plotter.renderers[0].camera.copy()
+            self._layout.removeWidget(self.plotter)
+            self.plotter.close()
+            self.plotter.setParent(None)
+            self.plotter.deleteLater()
+        p = QtInteractor(self, shape=shape, multi_samples=self._multi_samples, border=True,
+                         border_color="#555555", border_width=1)
+        p.setAcceptDrops(False)  # the main window takes dropped files
+        p.iren.clear_key_event_callbacks()  # the window's shortcuts replace pyvista's keys
+        p.set_background(BACKGROUND)
+        self._layout.addWidget(p)
+        self.plotter = p
+        self._saved_camera = camera
+
+    def set_views(self, keys: list[str], V: np.ndarray, F: np.ndarray,
+                  titles: dict[str, str]) -> None:
+        """Show ``keys`` (grid order), each starting from vertices ``V``.
+
+        Parameters
+        ----------
+        keys : list of str
+            View ids.
+        V, F : numpy.ndarray
+            Vertices and faces every view starts from.
+        titles : dict
+            Title text per key.
+        """
+        same_mesh = self._faces is not None and self._faces is F
+        shape = grid_shape(len(keys), self._aspect())
+        self._new_plotter(shape)
+        p = self.plotter
+        self.keys = list(keys)
+        self.meshes.clear()
+        self.actors.clear()
+        self.titles.clear()
+        self._faces = F
+        for i, key in enumerate(keys):
+            p.subplot(i // shape[1], i % shape[1])
+            mesh = _polydata(V, F)
+            actor = p.add_mesh(mesh, color=BONE, show_scalar_bar=False, reset_camera=False,
+                               pbr=False, smooth_shading=False)
+            mapper = actor.mapper
+            mapper.SetLookupTable(self.lut)
+            mapper.SetUseLookupTableScalarRange(True)
+            self.meshes[key] = mesh
+            self.actors[key] = actor
+            self.titles[key] = p.add_text(titles.get(key, key), position="upper_left",
+                                          font_size=9, color="white", name=f"title-{i}")
+        p.subplot(0, 0)
+        self.scalar_bar = p.add_scalar_bar(
+            title=" ", mapper=self.actors[keys[0]].mapper, n_labels=5, fmt="%.3g",
+            vertical=True, position_x=0.86, position_y=0.08, width=0.1, height=0.7,
+            title_font_size=12, label_font_size=11, color="white",
+        )
+        p.link_views()
+        if same_mesh and self._saved_camera is not None:
+            p.renderers[0].camera = self._saved_camera
+            p.link_views()
+        else:
+            p.view_isometric()
+            p.reset_camera()
+        self._apply_style()
+        self.apply_coloring(self.mode, self.lut.scalar_range, None, "")
+
+    def _aspect(self) -> float:
+        w, h = max(self.width(), 1), max(self.height(), 1)
+        return w / h if w > 10 and h > 10 else 16 / 9
+
+    # ---------------------------------------------------------------- content
+    def update_view(self, key: str, *, U=None, angle=None, distance=None, title=None) -> None:
+        """Replace a view's vertices, error arrays or title (no render)."""
+        if key not in self.meshes:
+            return
+        mesh = self.meshes[key]
+        if U is not None:
+            mesh.points = np.asarray(U, dtype=np.float64)
+        if angle is not None:
+            mesh.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)
+        if distance is not None:
+            mesh.point_data[DISTANCE] = np.asarray(distance, dtype=np.float64)
+        if title is not None:
+            self.titles[key].SetText(2, title)
+
+    def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str) -> None:
+        """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``."""
+        self.mode = mode
+        if cmap is not None:
+            self.lut.apply_cmap(cmap, n_values=256)
+        lo, hi = float(clim[0]), float(clim[1])
+        self.lut.scalar_range = (lo, hi if hi > lo else lo + 1e-12)
+        colored = COLOR_MODES.get(mode) is not None
+        for actor in self.actors.values():
+            m = actor.mapper
+            m.SetScalarVisibility(colored)
+            if mode == "angle":
+                m.SetScalarModeToUseCellFieldData()
+                m.SelectColorArray(ANGLE)
+            elif mode == "distance":
+                m.SetScalarModeToUsePointFieldData()
+                m.SelectColorArray(DISTANCE)
+        if self.scalar_bar is not None:
+            self.scalar_bar.SetVisibility(colored)
+            self.scalar_bar.SetTitle(bar_title or " ")
+
+    def render(self) -> None:
+        """Draw every view now, then emit :attr:`rendered`."""
+        if self.plotter is not None and not getattr(self.plotter, "_closed", True):
+            self.plotter._render()
+            self.rendered.emit()
+
+    # ---------------------------------------------------------------- camera
+    def standard_view(self, name: str) -> None:
+        """Look along one of :data:`STANDARD_VIEWS` (``'+X'`` ... ``'-Z'``)."""
+        vector, up = STANDARD_VIEWS[name]
+        p = self.plotter
+        p.subplot(0, 0)
+        p.view_vector(vector, viewup=up, render=False)
+        p.reset_camera(render=False)
+        self.render()
+
+    def reset_camera(self) -> None:
+        self.plotter.subplot(0, 0)
+        self.plotter.reset_camera(render=False)
+        self.render()
+
+    def set_wireframe(self, on: bool) -> None:
+        self.wireframe = bool(on)
+        self._apply_style()
+        self.render()
+
+    def set_parallel(self, on: bool) -> None:
+        self.parallel = bool(on)
+        self._apply_style()
+        self.render()
+
+    def _apply_style(self) -> None:
+        for actor in self.actors.values():
+            actor.prop.style = "wireframe" if self.wireframe else "surface"
+        if self.plotter is not None:
+            self.plotter.renderers[0].camera.parallel_projection = self.parallel
+
+    # ---------------------------------------------------------------- capture
+    def screenshot(self, key: str | None = None, *, scale: int = 1,
+                   transparent: bool = False) -> np.ndarray:
+        """RGB(A) image of the whole grid, or of the view ``key``.
+
+        Parameters
+        ----------
+        key : str, optional
+            One view; the whole grid when ``None``.
+        scale : int
+            Resolution multiplier (1 = window size).
+        transparent : bool
+            Transparent background (RGBA).
+
+        Returns
+        -------
+        numpy.ndarray, shape (h, w, 3 or 4), uint8
+        """
+        p = self.plotter
+        img = p.screenshot(None, transparent_background=transparent, scale=int(scale),
+                           return_img=True)
+        if key is None:
+            return np.ascontiguousarray(img)
+        h, w = img.shape[:2]
+        x0, y0, x1, y1 = p.renderers[self.keys.index(key)].GetViewport()
+        rows = slice(int(round(h * (1 - y1))), int(round(h * (1 - y0))))
+        cols = slice(int(round(w * x0)), int(round(w * x1)))
+        return np.ascontiguousarray(img[rows, cols])
+
+    def viewport_boxes(self, height: int, width: int) -> dict[str, tuple[slice, slice]]:
+        """Pixel rows and columns of each view in an image of the given size."""
+        out = {}
+        for i, key in enumerate(self.keys):
+            x0, y0, x1, y1 = self.plotter.renderers[i].GetViewport()
+            out[key] = (slice(int(round(height * (1 - y1))), int(round(height * (1 - y0)))),
+                        slice(int(round(width * x0)), int(round(width * x1))))
+        return out
+
+    def close_plotter(self) -> None:
+        """Release the render window (before the widget goes away)."""
+        if self.plotter is not None:
+            self.plotter.close()

@@ -1,0 +1,191 @@
+"""Background work of the viewer: mesh loading, noise, method runs.
+
+Each job is a plain generator or function (testable without Qt) wrapped in a superqt
+worker.  :class:`JobRunner` keeps at most one live job per key; starting a key again
+cancels the stale job, whose late signals are then ignored (a token per start).
+Workers never touch VTK: results travel to the GUI thread as signal arguments.
+"""
+
+from __future__ import annotations
+
+import traceback
+from collections.abc import Callable, Generator
+
+from PySide6.QtCore import QObject, QThread, QThreadPool, Signal
+from PySide6.QtCore import Slot as QtSlot
+from superqt.utils import GeneratorWorker, WorkerBase, create_worker
+
+from denoise.mesh import MeshError
+from denoise.pipeline import Case
+from denoise.registry import Progress, get_method
+
+from .state import MeshData, NoiseSettings, Slot, SlotResult, load_mesh_data, make_case, measure
+
+__all__ = ["JobRunner", "load_job", "noise_job", "slot_job"]
+
+
+def load_job(path) -> MeshData:
+    """Read and prepare a mesh (see :func:`app.state.load_mesh_data`)."""
+    return load_mesh_data(path)
+
+
+def noise_job(mesh: MeshData, noise: NoiseSettings) -> Case:
+    """The noisy case of a mesh."""
+    return make_case(mesh, noise)
+
+
+def slot_job(
+    key: str, method: str, preset: str, overrides: dict, case: Case
+) -> Generator[Progress, None, SlotResult]:
+    """Run one method on a case, yielding its progress; return the measured result.
+
+    Closing this generator closes the method's generator at its current ``yield``.
+    """
+    gen = get_method(method).steps(case.noisy, case.F, preset=preset, topology=case.topology,
+                                   **overrides)
+    try:
+        while True:
+            try:
+                progress = next(gen)
+            except StopIteration as stop:
+                result = stop.value
+                break
+            yield progress
+    finally:
+        gen.close()
+    return measure(key, case, result)
+
+
+def _message(exc: BaseException) -> str:
+    """One line for the error dialog; a traceback only for unexpected errors."""
+    if isinstance(exc, MeshError):
+        return str(exc)
+    tb = "".join(traceback.format_exception(type(exc), exc, exc.__traceback__, limit=-3))
+    return f"{type(exc).__name__}: {exc}\n\n{tb}"
+
+
+class JobRunner(QObject):
+    """Starts keyed jobs on its own thread pool and reports on the GUI thread.
+
+    Signals carry the job key; results of a job superseded by a newer start of the
+    same key, or cancelled, are dropped.
+
+    Parameters
+    ----------
+    parent : QObject, optional
+    threads : int, optional
+        Pool size; the number of cores (at least 2) by default.
+    """
+
+    progressed = Signal(str, object)  # key, Progress
+    returned = Signal(str, object)  # key, return value
+    failed = Signal(str, str)  # key, message
+    idle = Signal()  # no live job is left
+
+    def __init__(self, parent: QObject | None = None, *, threads: int | None = None):
+        super().__init__(parent)
+        self.pool = QThreadPool(self)
+        self.pool.setMaxThreadCount(threads or max(2, QThread.idealThreadCount()))
+        self._live: dict[str, tuple[int, WorkerBase, _Relay]] = {}
+        self._workers: set[WorkerBase] = set()  # strong references until each finishes
+        self._token = 0
+
+    def start(self, key: str, func: Callable, *args, priority: int = 0) -> None:
+        """Run ``func(*args)`` (a generator function or a function) as job ``key``.
+
+        A higher ``priority`` runs sooner when all threads are busy.
+        """
+        self.cancel(key)
+        self._token += 1
+        worker = create_worker(func, *args, _start_thread=False, _ignore_errors=True)
+        relay = _Relay(self, key, self._token, worker)
+        self._live[key] = (self._token, worker, relay)
+        if isinstance(worker, GeneratorWorker):
+            worker.yielded.connect(relay.on_yield)
+        worker.returned.connect(relay.on_return)
+        worker.errored.connect(relay.on_error)
+        worker.finished.connect(relay.on_finished)
+        self._workers.add(worker)
+        self.pool.start(worker, priority)
+
+    def cancel(self, key: str) -> None:
+        """Stop job ``key``: drop it if still queued, else at its next ``yield``."""
+        entry = self._live.pop(key, None)
+        if entry is not None:
+            _, worker, relay = entry
+            worker.quit()
+            if self.pool.tryTake(worker):  # never started: no signal will come
+                self._workers.discard(worker)
+                relay.deleteLater()
+            self._check_idle()
+
+    def cancel_all(self, prefix: str = "") -> None:
+        """Cancel every live job whose key starts with ``prefix``."""
+        for key in [k for k in self._live if k.startswith(prefix)]:
+            self.cancel(key)
+
+    def is_live(self, key: str) -> bool:
+        return key in self._live
+
+    def live_keys(self) -> list[str]:
+        return list(self._live)
+
+    def wait(self, msecs: int = 10000) -> bool:
+        """Block until the pool's threads are done; True if they are."""
+        return self.pool.waitForDone(msecs)
+
+    # ------------------------------------------------------------ handlers
+    def _current(self, key: str, token: int) -> bool:
+        entry = self._live.get(key)
+        return entry is not None and entry[0] == token
+
+    def _on_yield(self, key: str, token: int, progress) -> None:
+        if self._current(key, token):
+            self.progressed.emit(key, progress)
+
+    def _on_return(self, key: str, token: int, value) -> None:
+        if self._current(key, token):
+            self._live.pop(key)
+            self.returned.emit(key, value)
+            self._check_idle()
+
+    def _on_error(self, key: str, token: int, exc: BaseException) -> None:
+        if self._current(key, token):
+            self._live.pop(key)
+            self.failed.emit(key, _message(exc))
+            self._check_idle()
+
+    def _check_idle(self) -> None:
+        if not self._live:
+            self.idle.emit()
+
+
+class _Relay(QObject):
+    """Receives one worker's signals on the GUI thread (a QObject slot is queued there)."""
+
+    def __init__(self, runner: JobRunner, key: str, token: int, worker: WorkerBase):
+        super().__init__(runner)
+        self.runner, self.key, self.token, self.worker = runner, key, token, worker
+
+    @QtSlot(object)
+    def on_yield(self, value) -> None:
+        self.runner._on_yield(self.key, self.token, value)
+
+    @QtSlot(object)
+    def on_return(self, value) -> None:
+        self.runner._on_return(self.key, self.token, value)
+
+    @QtSlot(object)
+    def on_error(self, exc) -> None:
+        self.runner._on_error(self.key, self.token, exc)
+
+    @QtSlot()
+    def on_finished(self) -> None:
+        self.runner._workers.discard(self.worker)
+        self.worker = None
+        self.deleteLater()
+
+
+def slot_args(slot: Slot, case: Case) -> tuple:
+    """Arguments of :func:`slot_job` for a slot (copied, so later edits do not leak in)."""
+    return (slot.key, slot.method, slot.preset, dict(slot.overrides), case)

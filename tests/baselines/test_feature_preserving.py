@@ -1,0 +1,275 @@
+"""Feature-preserving baselines: ``gnf`` (Zhang et al. 2015), ``rmd`` (Yadav et al.
+2018), ``msal`` (Huang & Ascher 2008) and their private helpers.
+
+Small procedural meshes, seeded noise; every check names a behaviour that would break.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from baselines import _guided
+from baselines._common import NormalMatcher
+from denoise.geometry import Topology, face_normals, vertex_normals
+from denoise.metrics import face_angle_error
+from denoise.noise import add_noise
+from denoise.registry import get_method
+from tests.conftest import grid_plane, icosphere
+
+METHODS = ("gnf",)  # rmd and msal join when they land
+
+
+def _eo(V, U, F):
+    return float(face_angle_error(V, U, F).mean())
+
+
+def _run(name, V, F, **kw):
+    return get_method(name).run(V, F, **kw)
+
+
+# ------------------------------------------------------------------ the registry
+@pytest.mark.parametrize("name", METHODS)
+def test_registered_with_valid_defaults(name):
+    m = get_method(name)
+    assert m.reference
+    values = m.resolve("default")
+    for p in m.params:
+        assert p.validate(values[p.name]) == values[p.name]
+
+
+# ------------------------------------------------------------- denoising quality
+@pytest.mark.parametrize("name", METHODS)
+def test_reduces_error_on_noisy_sphere(name, sphere):
+    V, F = sphere
+    Vn = add_noise(V, F, 0.5, seed=1)
+    before = _eo(V, Vn, F)
+    res = _run(name, Vn, F)
+    after = _eo(V, res.U, F)
+    assert after < before / 3.0, (before, after)
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_reduces_error_on_noisy_cube(name, box):
+    V, F = box
+    Vn = add_noise(V, F, 0.5, seed=2)
+    before = _eo(V, Vn, F)
+    after = _eo(V, _run(name, Vn, F).U, F)
+    assert after < before / 3.0, (before, after)
+
+
+def _uniform_laplacian(V, F, iterations, lam=0.5):
+    topo = Topology(F, len(V))
+    A = topo.adjacency.copy()
+    A.data[:] = 1.0
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    U = V.copy()
+    for _ in range(iterations):
+        avg = (A @ U) / np.maximum(deg, 1)[:, None]
+        U = U + lam * (avg - U)
+    return U
+
+
+def _edge_faces_error(V, U, F):
+    """Mean normal error of the faces touching a sharp (>= 60 degree) clean edge."""
+    topo = Topology(F, len(V))
+    p = topo.face_adjacency_edge
+    n = face_normals(V, F)
+    sharp = np.einsum("ij,ij->i", n[p[:, 0]], n[p[:, 1]]) < 0.5
+    faces = np.unique(p[sharp].ravel())
+    return float(face_angle_error(V, U, F)[faces].mean())
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_keeps_cube_edges_better_than_laplacian(name, box):
+    V, F = box
+    Vn = add_noise(V, F, 0.4, seed=3)
+    ours = _edge_faces_error(V, _run(name, Vn, F).U, F)
+    best_lap = min(_edge_faces_error(V, _uniform_laplacian(Vn, F, k), F) for k in (2, 5, 10))
+    assert ours < best_lap, (ours, best_lap)
+
+
+# ----------------------------------------------------------------- invariants
+@pytest.mark.parametrize("name", METHODS)
+def test_clean_plane_stays_put(name, plane):
+    V, F = plane
+    U = _run(name, V, F).U
+    assert np.abs(U[:, 2]).max() < 1e-9
+    # interior vertices do not drift either (no tangential smoothing of a regular grid
+    # beyond round-off, except what the method documents)
+    assert np.abs(U - V).max() < 0.05
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_shapes_kept_and_inputs_untouched(name, sphere):
+    V, F = sphere
+    Vn = add_noise(V, F, 0.3, seed=4)
+    V0, F0 = Vn.copy(), F.copy()
+    res = _run(name, Vn, F)
+    assert res.U.shape == Vn.shape
+    assert res.U is not Vn
+    assert np.array_equal(Vn, V0) and np.array_equal(F, F0)
+    assert res.info["iterations"] >= 1
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_permutation_invariance(name):
+    V, F = icosphere(2)
+    Vn = add_noise(V, F, 0.4, seed=5)
+    rng = np.random.default_rng(6)
+    pv = rng.permutation(len(V))
+    pf = rng.permutation(len(F))
+    inv = np.empty_like(pv)
+    inv[pv] = np.arange(len(pv))
+    Vp = Vn[pv]  # new vertex k is old vertex pv[k]
+    Fp = inv[F][pf]
+    Fp = np.roll(Fp, 1, axis=1)  # rotate the corners too (orientation kept)
+    U = _run(name, Vn, F).U
+    Up = _run(name, Vp, Fp).U
+    np.testing.assert_allclose(Up, U[pv], atol=1e-9)
+
+
+def _awkward():
+    """Sphere + open noisy patch + isolated vertices + degenerate and duplicate faces."""
+    Vs, Fs = icosphere(2)
+    Vp, Fp = grid_plane(6)
+    Vp = Vp + [3.0, 0.0, 0.0]
+    V = np.concatenate([Vs, Vp, [[10.0, 10.0, 10.0], [-5.0, 2.0, 1.0]]])
+    Fp = Fp + len(Vs)
+    extra = np.array(
+        [
+            Fs[0],  # duplicate face
+            [Fs[1, 0], Fs[1, 0], Fs[1, 1]],  # repeated index
+            [Fp[0, 0], Fp[0, 1], Fp[0, 1]],  # repeated index on the open patch
+        ]
+    )
+    F = np.concatenate([Fs, Fp, extra]).astype(np.int64)
+    # a zero-area face: three collinear new vertices attached to nothing else
+    a = len(V)
+    V = np.concatenate([V, [[0.0, 5.0, 0.0], [0.5, 5.0, 0.0], [1.0, 5.0, 0.0]]])
+    F = np.concatenate([F, [[a, a + 1, a + 2]]])
+    return V, F
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_no_nan_on_awkward_mesh(name):
+    V, F = _awkward()
+    rng = np.random.default_rng(7)
+    Vn = V + 0.02 * rng.standard_normal(V.shape)
+    isolated = ~Topology(F, len(V)).referenced
+    res = _run(name, Vn, F)
+    assert np.isfinite(res.U).all()
+    np.testing.assert_array_equal(res.U[isolated], Vn[isolated])
+
+
+@pytest.mark.parametrize("name", METHODS)
+def test_single_triangle(name):
+    V = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    F = np.array([[0, 1, 2]])
+    assert np.isfinite(_run(name, V, F).U).all()
+
+
+# ------------------------------------------------------------------- helpers
+def test_tukey_is_the_papers_biweight():
+    x = np.array([0.0, 0.5, 1.0, 2.5])
+    w = _guided.tukey(x, 2.0)
+    np.testing.assert_allclose(w, [1.0, (1 - 0.0625) ** 2, (1 - 0.25) ** 2, 0.0])
+    # the typo 1 - x^2 / sigma * sigma would give 1 - 0.25 = 0.75 at x = 0.5
+    assert abs(w[1] - 0.75) > 0.1
+
+
+def _brute_patches(F, m):
+    sets = [set(f) for f in F]
+    return [[j for j in range(m) if sets[i] & sets[j]] for i in range(m)]
+
+
+def test_patch_consistency_matches_brute_force():
+    V, F = icosphere(1)
+    V = add_noise(V, F, 0.5, seed=8)
+    topo = Topology(F, len(V))
+    N = face_normals(V, F)
+    ps = _guided.patch_structure(topo)
+    H = _guided.patch_consistency(N, ps)
+    patches = _brute_patches(F, len(F))
+    edges = topo.face_adjacency_edge
+    for j, P in enumerate(patches):
+        D = max(np.linalg.norm(N[a] - N[b]) for a in P for b in P)
+        inside = [e for e in edges if e[0] in P and e[1] in P]
+        tv = [np.linalg.norm(N[a] - N[b]) for a, b in inside]
+        expect = D * max(tv) / (sum(tv) + 1e-9)
+        assert H[j] == pytest.approx(expect, rel=1e-9)
+
+
+def test_radius_neighbourhood_matches_breadth_first_search():
+    V, F = icosphere(2)
+    V = add_noise(V, F, 0.6, seed=9)
+    topo = Topology(F, len(V))
+    C = V[F].mean(axis=1)
+    p = topo.face_adjacency_edge
+    radius = 1.6 * np.linalg.norm(C[p[:, 0]] - C[p[:, 1]], axis=1).mean()
+    nb = _guided.radius_neighbourhood(C, topo, radius)
+    patches = _brute_patches(F, len(F))
+    for i in range(0, len(F), 7):
+        seen, queue, found = {i}, deque([i]), {i}
+        while queue:
+            f = queue.popleft()
+            for g in patches[f]:
+                if g not in seen:
+                    seen.add(g)
+                    if np.linalg.norm(C[g] - C[i]) <= radius:
+                        found.add(g)
+                        queue.append(g)
+        got = set(nb.cols[nb.indptr[i] : nb.indptr[i + 1]].tolist())
+        assert got == found
+
+
+def test_vertex_update_equals_common_matcher():
+    V, F = icosphere(2)
+    Vn = add_noise(V, F, 0.5, seed=10)
+    topo = Topology(F, len(V))
+    N = face_normals(V, F)
+    ours = _guided.VertexUpdate(F, N, topology=topo).run(Vn, 5)
+    theirs = Vn
+    matcher = NormalMatcher(F, N, topology=topo)
+    for _ in range(5):
+        theirs = matcher.step(theirs)
+    np.testing.assert_allclose(ours, theirs, atol=1e-12)
+
+
+def test_gnf_guidance_picks_flat_patch_next_to_edge(box):
+    # on a clean cube a face with a flat candidate patch (consistency 0) gets its own
+    # side's normal as guidance, even when it touches an edge of the cube
+    V, F = box
+    topo = Topology(F, len(V))
+    from baselines.gnf import guidance_normals
+
+    N = face_normals(V, F)
+    G = guidance_normals(N, np.full(len(F), 1.0), topo)
+    patches = _brute_patches(F, len(F))
+    flat = np.array([all(np.allclose(N[a], N[j]) for a in patches[j]) for j in range(len(F))])
+    has_flat = np.array([flat[patches[i]].any() for i in range(len(F))])
+    near_edge = np.array([not flat[i] for i in range(len(F))])
+    assert (has_flat & near_edge).sum() > 0.1 * len(F)
+    np.testing.assert_allclose(G[has_flat], N[has_flat], atol=1e-12)
+
+
+def test_gnf_defaults_are_the_papers():
+    m = get_method("gnf")
+    v = m.resolve("default")
+    assert v == {
+        "neighbourhood": "geometric",
+        "radius": 2.0,
+        "sigma_s": 1.0,
+        "sigma_r": 0.35,
+        "normal_iterations": 20,
+        "vertex_iterations": 10,
+    }
+
+
+def test_vertex_normals_helper_sanity():
+    # the noise model moves vertices along these normals; a flat plane has +z normals
+    V, F = grid_plane(5)
+    n = vertex_normals(V, F)
+    assert np.allclose(np.abs(n[:, 2]), 1.0)

@@ -12,6 +12,13 @@ Each outer iteration ``k`` (METHOD.md fixes every ambiguity for preset ``paper``
    ``u^(k)`` (Eq. 16), ``r = v`` (the noisy input, ``rhs='input'``) or ``u^(k)``
    (``rhs='previous'``).
 
+Extension (not in the paper, off in preset ``paper``): ``feedback_rounds = R`` repeats
+the ``outer_iterations`` steps ``R`` more times on the data ``v_{r+1} = v_r + (v - u)``
+(the residual added back: Bregman iteration of the Tikhonov problem Eq. 14, "twicing"
+for R = 1).  It restores the low frequencies that Laplacian smoothing shrinks, so a
+stronger smoothing can be used; within a round, ``rhs='previous'`` chains the steps
+from ``v_r``.
+
 Vertices without an edge are left in place and excluded from the system.
 
 Use :func:`denoise` for a one-shot call, :class:`OursSolver` to keep the
@@ -56,6 +63,8 @@ PARAMS: tuple[Param, ...] = (
           help="width of the normal term of the position-normal kernel"),
     Param("rhs", "input", kind="choice", choices=("input", "previous"),
           help="right-hand side of Eq. 16: the noisy input v, or the previous estimate"),
+    Param("feedback_rounds", 0, 0, 20, kind="int",
+          help="extension: extra rounds on the data v + (v - u) (Bregman / twicing); 0 = off"),
     Param("alpha", None, 0.0, 1000.0, optional=True,
           help="data-term weight alpha (auto: 1/d_min of the weighted degree)"),
     Param("beta", None, 0.0, 1000.0, optional=True,
@@ -81,6 +90,7 @@ PAPER = {
     "bandwidth_scale": 1.0,
     "kernel": "position",
     "rhs": "input",
+    "feedback_rounds": 0,
     "alpha": None,
     "beta": None,
     "balancing": "knight-ruiz",
@@ -163,10 +173,17 @@ class OursSolver:
         v = np.array(g.restrict(V), dtype=np.float64, order="C")
         u = v.copy()
         x_prev = None
-        n_outer = int(p["outer_iterations"])
+        steps_per_round = int(p["outer_iterations"])
+        n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
+        data = v
         for k in range(n_outer):
             t0 = time.perf_counter()
-            ops = self.operators(u, v, x0=x_prev, _checked=p)
+            first = k % steps_per_round == 0
+            if first and k > 0:
+                data = data + (v - u)  # residual feedback (extension)
+            # rhs: the round's data in every step ('input') or only in its first step
+            rhs_src = data if (p["rhs"] == "input" or first) else u
+            ops = self.operators(u, rhs_src, x0=x_prev, _checked=p)
             x_prev = np.where(ops.x > 0, ops.x, 1.0)  # warm start of the next balancing
             binfo, alpha, beta, A, b = ops.balance_info, ops.alpha, ops.beta, ops.A, ops.b
             u_new, cinfo = cg(A, b, u, rtol=float(p["cg_tol"]), maxiter=int(p["cg_maxiter"]))
@@ -212,7 +229,8 @@ class OursSolver:
             Current estimate on :attr:`KernelGraph.active` (all vertices for a mesh
             without isolated ones).
         V : numpy.ndarray, shape (n_active, 3), optional
-            Noisy input for the right-hand side (default ``U``).
+            Signal of the right-hand side ``b = (I + alpha L) V`` (default ``U``); the
+            caller picks it by ``rhs`` (:meth:`steps`), ``params['rhs']`` is not used here.
         x0 : numpy.ndarray, optional
             Warm start of the balancing.
         **params
@@ -256,8 +274,7 @@ class OursSolver:
         if dead.any():
             Wdata[g.diagonal[dead]] = 1.0
         W = g.matrix(Wdata)
-        base = v if p["rhs"] == "input" else u
-        b = base + alpha * (base - W @ base)
+        b = v + alpha * (v - W @ v)
         c = alpha + beta
         Adata = Wdata * (-c)
         Adata[g.diagonal] += 1.0 + c

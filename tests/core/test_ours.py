@@ -165,7 +165,7 @@ def test_cg_residual_bound_in_the_method():
 
 # --------------------------------------------------------- dense reference
 def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=True,
-                    alpha=None, beta=None):
+                    alpha=None, beta=None, rounds=0):
     """Algorithm 1 with dense numpy arrays, a loop per vertex and a direct solve."""
     n = len(V)
     Adj = np.zeros((n, n), bool)
@@ -174,7 +174,10 @@ def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=Tr
     np.fill_diagonal(Adj, False)
     v = V.copy()
     u = V.copy()
-    for _ in range(iters):
+    data = V.copy()
+    for k in range(iters * (1 + rounds)):
+        if k and k % iters == 0:
+            data = data + (v - u)
         D = np.linalg.norm(u[:, None] - u[None], axis=2)
         mads = np.array([np.median(np.abs(D[i, Adj[i]] - np.median(D[i, Adj[i]])))
                          for i in range(n)])
@@ -192,7 +195,7 @@ def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=Tr
         d = S.sum(axis=1)
         a = 1 / d.min() if alpha is None else alpha
         b = 1 / d.max() if beta is None else beta
-        base = v if rhs == "input" else u
+        base = data if (rhs == "input" or k % iters == 0) else u
         u = np.linalg.solve(np.eye(n) + (a + b) * L, (np.eye(n) + a * L) @ base)
     return u
 
@@ -201,6 +204,8 @@ def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=Tr
     dict(iters=5),
     dict(iters=3, rule="mean-edge", rhs="previous"),
     dict(iters=2, rule="mean", self_loops=False, alpha=0.5, beta=3.0),
+    dict(iters=2, rule="mean-edge", rhs="previous", alpha=0.0, beta=2.0, rounds=2),
+    dict(iters=2, rule="paper-sum", rhs="input", beta=4.0, rounds=1),
 ])
 def test_sparse_equals_dense_reference(params):
     V, N, F = noisy_sphere(sub=1, level=0.5, seed=7)
@@ -208,13 +213,20 @@ def test_sparse_equals_dense_reference(params):
     U, info = denoise(
         N, F, outer_iterations=params["iters"], bandwidth_rule=params.get("rule", "paper-sum"),
         rhs=params.get("rhs", "input"), self_loops=params.get("self_loops", True),
-        alpha=params.get("alpha"), beta=params.get("beta"), cg_tol=1e-13, sinkhorn_tol=1e-13)
+        alpha=params.get("alpha"), beta=params.get("beta"), cg_tol=1e-13, sinkhorn_tol=1e-13,
+        feedback_rounds=params.get("rounds", 0))
     assert np.abs(U - N).max() > 1e-3  # it moved (the comparison means something)
     np.testing.assert_allclose(U, ref, atol=1e-9 * np.abs(N).max())
 
 
 # -------------------------------------------------------------- invariances
-PRESET_CASES = ["paper", "default", {"rhs": "previous", "bandwidth_rule": "mean-edge", "beta": 3.0}]
+PRESET_CASES = [
+    "paper",
+    "default",
+    {"rhs": "previous", "bandwidth_rule": "mean-edge", "beta": 3.0},
+    {"rhs": "previous", "alpha": 0.0, "beta": 3.0, "outer_iterations": 2, "feedback_rounds": 1,
+     "kernel": "position-normal", "bandwidth_rule": "mean"},
+]
 
 
 def run_case(V, F, case):

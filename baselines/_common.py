@@ -17,12 +17,16 @@ Stable API (other baselines import it):
 - :class:`NormalMatcher`, :func:`match_normals` -- move vertices so that the faces take
   prescribed normals (the vertex update of Sun et al. 2007 / Zheng et al. 2011).
 - :func:`unit_rows` -- rows scaled to unit length, zero rows kept zero.
+- :func:`vertex_normals_fast` -- area-weighted unit vertex normals through the cached
+  incidence matrix (same result as :func:`denoise.geometry.vertex_normals` for faces with
+  distinct corners).
 """
 
 from __future__ import annotations
 
 import weakref
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -32,11 +36,13 @@ from denoise.geometry import Topology
 __all__ = [
     "FaceNeighbourhood",
     "NormalMatcher",
+    "face_area_vectors",
     "face_centroids",
     "face_neighbourhood",
     "match_normals",
     "mean_adjacent_centroid_distance",
     "unit_rows",
+    "vertex_normals_fast",
     "vertex_rings",
 ]
 
@@ -68,9 +74,26 @@ def unit_rows(X: np.ndarray) -> np.ndarray:
     return np.divide(X, norm, out=np.zeros_like(X, dtype=np.float64), where=ok)
 
 
+def face_area_vectors(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+    """``(v1 - v0) x (v2 - v0)`` per face, shape ``(m, 3)``: twice the area times the normal."""
+    a = np.take(V, F[:, 0], axis=0)
+    return np.cross(np.take(V, F[:, 1], axis=0) - a, np.take(V, F[:, 2], axis=0) - a)
+
+
+def vertex_normals_fast(V: np.ndarray, F: np.ndarray, topology: Topology) -> np.ndarray:
+    """Unit area-weighted vertex normals ``(n, 3)``; zero for vertices without faces.
+
+    A face that lists a vertex twice has zero area and contributes nothing, so the result
+    equals :func:`denoise.geometry.vertex_normals`; this version sums through the
+    topology's sparse incidence matrix, several times faster than ``np.add.at``.
+    """
+    return unit_rows(topology.vertex_faces @ face_area_vectors(V, F))
+
+
 def face_centroids(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Triangle centroids ``(V[a] + V[b] + V[c]) / 3``, shape ``(m, 3)``."""
-    return (V[F[:, 0]] + V[F[:, 1]] + V[F[:, 2]]) / 3.0
+    return (np.take(V, F[:, 0], axis=0) + np.take(V, F[:, 1], axis=0)
+            + np.take(V, F[:, 2], axis=0)) / 3.0
 
 
 @dataclass(frozen=True)
@@ -98,6 +121,22 @@ class FaceNeighbourhood:
     n_faces: int
     include_self: bool
     kind: str
+
+    @cached_property
+    def upper(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The pairs with ``rows < cols`` as ``(rows, cols, indptr)``, CSR order.
+
+        With a symmetric weight ``s_ij`` stored once per unordered pair in a CSR matrix
+        ``S_up`` over this pattern, ``S @ X = S_up @ X + S_up.T @ X``: half the pairwise
+        work of the full pattern.
+        """
+        keep = self.cols > self.rows
+        rows, cols = self.rows[keep], self.cols[keep]
+        indptr = np.zeros(self.n_faces + 1, dtype=np.int64)
+        np.cumsum(np.bincount(rows, minlength=self.n_faces), out=indptr[1:])
+        for arr in (rows, cols, indptr):
+            arr.setflags(write=False)
+        return rows, cols, indptr
 
     def weighted_sum(self, weights: np.ndarray, X: np.ndarray) -> np.ndarray:
         """``out[i] = sum_k weights[k] * X[cols[k]]`` over the pairs of row ``i``.

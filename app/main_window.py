@@ -183,10 +183,11 @@ class MainWindow(QMainWindow):
         dock = QDockWidget("Mesh report", self)
         dock.setObjectName("report")
         dock.setWidget(self.report_panel)
-        self.addDockWidget(Qt.DockWidgetArea.RightDockWidgetArea, dock)
+        self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, dock)
         self.report_dock = dock
-        self.resizeDocks([self.table_dock], [200], Qt.Orientation.Vertical)
-        self.resizeDocks([self.report_dock], [220], Qt.Orientation.Horizontal)
+        self.tabifyDockWidget(self.controls_dock, self.report_dock)
+        self.controls_dock.raise_()
+        self.resizeDocks([self.table_dock], [230], Qt.Orientation.Vertical)
 
     def _action(self, menu, text: str, slot, shortcut=None, *, checkable=False, tip=""):
         act = QAction(text, self)

@@ -263,6 +263,9 @@ class MethodPanel(QGroupBox):
         top.addWidget(self.reset_button)
         if spec.params or len(spec.presets) > 1:
             form.addRow("preset", top)
+        else:  # nothing to set (the noisy input): no preset row
+            self.preset.hide()
+            self.reset_button.hide()
         self.editors: dict[str, ParamEditor] = {}
         for p in spec.params:
             ed = make_editor(p, self)

@@ -43,7 +43,7 @@ __all__ = [
 #: Colouring of the surfaces: label and unit of the scalar bar (``None``: plain shading).
 COLOR_MODES = {
     "shaded": None,
-    "angle": "normal angle error (deg)",
+    "angle": "angle error (deg)",
     "distance": "distance to clean",
 }
 #: Perceptually uniform colormaps offered for the error colouring.
@@ -364,12 +364,19 @@ class ViewerState:
         return res.angle if self.color_mode == "angle" else res.distance
 
     def auto_clim(self) -> tuple[float, float]:
-        """One range for all views: 0 to the largest 98th percentile among them."""
+        """One range for all views: 0 to the largest 95th percentile of the method views.
+
+        The noisy input is left out when a method has finished, so the range resolves
+        the differences between methods and the noisy view saturates.
+        """
+        keys = [k for k in self.view_keys() if k not in ("clean", "noisy") and k in self.results]
+        if not keys:
+            keys = self.view_keys()
         top = 0.0
-        for key in self.view_keys():
+        for key in keys:
             s = self.scalars(key)
             if s is not None and len(s):
-                top = max(top, float(np.percentile(s, 98)))
+                top = max(top, float(np.percentile(s, 95)))
         if not top > 0:
             top = 1.0
         return 0.0, top

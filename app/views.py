@@ -11,6 +11,7 @@ import pyvista as pv
 from PySide6.QtCore import Signal
 from PySide6.QtWidgets import QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
+from vtkmodules.vtkRenderingCore import vtkTextActor
 
 from .state import COLOR_MODES, grid_shape
 
@@ -27,6 +28,8 @@ STANDARD_VIEWS = {
     "+Z": ((0, 0, 1), (0, 1, 0)),
     "-Z": ((0, 0, -1), (0, 1, 0)),
 }
+TITLE_PT = 13
+FIT_ZOOM = 1.3
 # Array names on every view's PolyData.
 ANGLE, DISTANCE = "angle_deg", "distance"
 
@@ -36,6 +39,22 @@ def _polydata(V: np.ndarray, F: np.ndarray) -> pv.PolyData:
     mesh.cell_data[ANGLE] = np.zeros(len(F))
     mesh.point_data[DISTANCE] = np.zeros(len(V))
     return mesh
+
+
+def _title_actor(text: str) -> vtkTextActor:
+    """Top-left title of a view: a fixed pixel font size (corner annotations rescale)."""
+    actor = vtkTextActor()
+    actor.SetInput(text)
+    actor.SetTextScaleModeToNone()
+    coord = actor.GetPositionCoordinate()
+    coord.SetCoordinateSystemToNormalizedViewport()
+    coord.SetValue(0.02, 0.975)
+    prop = actor.GetTextProperty()
+    prop.SetFontSize(TITLE_PT)
+    prop.SetColor(1.0, 1.0, 1.0)
+    prop.SetVerticalJustificationToTop()
+    prop.SetJustificationToLeft()
+    return actor
 
 
 class ComparisonGrid(QWidget):
@@ -124,12 +143,12 @@ class ComparisonGrid(QWidget):
             mapper.SetUseLookupTableScalarRange(True)
             self.meshes[key] = mesh
             self.actors[key] = actor
-            self.titles[key] = p.add_text(titles.get(key, key), position="upper_left",
-                                          font_size=9, color="white", name=f"title-{i}")
+            self.titles[key] = _title_actor(titles.get(key, key))
+            p.renderer.AddViewProp(self.titles[key])
         p.subplot(0, 0)
         self.scalar_bar = p.add_scalar_bar(
             title=" ", mapper=self.actors[keys[0]].mapper, n_labels=5, fmt="%.3g",
-            vertical=True, position_x=0.86, position_y=0.08, width=0.1, height=0.7,
+            vertical=False, position_x=0.15, position_y=0.02, width=0.7, height=0.14,
             title_font_size=12, label_font_size=11, color="white",
         )
         p.link_views()
@@ -138,7 +157,8 @@ class ComparisonGrid(QWidget):
             p.link_views()
         else:
             p.view_isometric()
-            p.reset_camera()
+            self._fit()
+        self._saved_camera = None
         self._apply_style()
         self.apply_coloring(self.mode, self.lut.scalar_range, None, "")
 
@@ -159,7 +179,7 @@ class ComparisonGrid(QWidget):
         if distance is not None:
             mesh.point_data[DISTANCE] = np.asarray(distance, dtype=np.float64)
         if title is not None:
-            self.titles[key].SetText(2, title)
+            self.titles[key].SetInput(title)
 
     def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str) -> None:
         """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``."""
@@ -195,13 +215,19 @@ class ComparisonGrid(QWidget):
         p = self.plotter
         p.subplot(0, 0)
         p.view_vector(vector, viewup=up, render=False)
-        p.reset_camera(render=False)
+        self._fit()
         self.render()
 
     def reset_camera(self) -> None:
-        self.plotter.subplot(0, 0)
-        self.plotter.reset_camera(render=False)
+        self._fit()
         self.render()
+
+    def _fit(self) -> None:
+        """Fit the mesh in view 0 (and so in all), a little tighter than VTK's bounding sphere."""
+        p = self.plotter
+        p.subplot(0, 0)
+        p.reset_camera(render=False)
+        p.renderers[0].camera.zoom(FIT_ZOOM)
 
     def set_wireframe(self, on: bool) -> None:
         self.wireframe = bool(on)
@@ -261,3 +287,7 @@ class ComparisonGrid(QWidget):
         """Release the render window (before the widget goes away)."""
         if self.plotter is not None:
             self.plotter.close()
+        self.meshes.clear()
+        self.actors.clear()
+        self.titles.clear()
+        self.scalar_bar = None

@@ -39,23 +39,157 @@ def _add_run(sub) -> None:
             "the reference. With neither, only Q and timing are measured."
         ),
     )
-    p.add_argument("input", metavar="INPUT", help="mesh file (ply, stl, obj, off, vtk, vtp)")
+    p.add_argument("input", metavar="INPUT", nargs="?",
+                   help="mesh file (ply, stl, obj, off, vtk, vtp); not with --session")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--noise", type=float, metavar="LEVEL",
                    help="inject noise of LEVEL x mean edge length into INPUT")
     g.add_argument("--clean", metavar="CLEAN", help="clean reference of an already noisy INPUT")
     from .noise import NOISE_MODELS
 
-    p.add_argument("--noise-model", default="normal", choices=list(NOISE_MODELS),
+    p.add_argument("--noise-model", choices=list(NOISE_MODELS),
                    help="noise model (default: normal)")
-    p.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
-    p.add_argument("--method", default="ours", help="method name, see `carpal-denoise methods`")
-    p.add_argument("--preset", default="default", help="preset of the method (default: default)")
+    p.add_argument("--seed", type=int, help="noise seed (default: 0)")
+    p.add_argument("--method", help="method name, see `carpal-denoise methods` (default: ours; "
+                   "with --session: which of the session's methods)")
+    p.add_argument("--preset", help="preset of the method (default: default)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a parameter; repeatable")
     p.add_argument("--out", metavar="OUT", help="write the denoised mesh (ply, obj, off, stl, vtp)")
     p.add_argument("--csv", metavar="CSV", help="write the metric row as CSV")
+    p.add_argument("--session", metavar="FILE",
+                   help="take INPUT, noise, seed, method, preset and parameters from a saved session")
+    p.add_argument("--save-session", metavar="FILE",
+                   help="save this run (mesh sha256, noise, method, parameters, result) as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no table on stdout")
+
+
+def _add_bench(sub) -> None:
+    from .noise import NOISE_MODELS
+    from .tune import DEFAULT_BUDGET, TUNE_SEED
+
+    p = sub.add_parser(
+        "bench",
+        help="Tables 1-2: every mesh x noise level x seed x method, mean ± sd over seeds",
+        description=(
+            "Run every MESH x noise level x seed x method in parallel processes, write one CSV "
+            "row per run (the `run` columns) and print Table 1 (Eo, Ef, Q as mean ± sd over the "
+            "evaluation seeds 0..N-1, best per column in bold) and Table 2 (seconds per "
+            "iteration, iteration counts). --tune also tunes every method on noise seed "
+            f"{TUNE_SEED} (never an evaluation seed) and reports it at its preset and tuned. "
+            "A run that fails is reported as failed."
+        ),
+    )
+    p.add_argument("meshes", metavar="MESH", nargs="*", help="clean meshes (noisy scans with --scan)")
+    p.add_argument("--noise", type=float, nargs="+", metavar="L",
+                   help="noise levels x mean edge length (default: 0.5 0.7)")
+    p.add_argument("--noise-model", choices=list(NOISE_MODELS), help="noise model (default: normal)")
+    p.add_argument("--seeds", type=int, metavar="N", help="evaluation seeds 0..N-1 (default: 3)")
+    p.add_argument("--methods", metavar="LIST",
+                   help="comma list of NAME or NAME:PRESET, or all (default: all)")
+    p.add_argument("--tune", action="store_true",
+                   help="also tune every method's parameters for the lowest Ef (bounded budget)")
+    p.add_argument("--tune-budget", type=int, metavar="N",
+                   help=f"evaluations per method, mesh and level when tuning (default: {DEFAULT_BUDGET})")
+    p.add_argument("--scan", action="store_true",
+                   help="MESHes are real noisy scans: no noise injected, no ground truth; "
+                        "Q and displacement from the input only")
+    p.add_argument("--csv", metavar="OUT", help="write one row per run")
+    p.add_argument("--summary", metavar="OUT", help="write the tables as Markdown (.md) or LaTeX (.tex)")
+    p.add_argument("--jobs", type=int, metavar="N",
+                   help="worker processes (default: number of CPUs; 1 = no subprocesses)")
+    p.add_argument("--session", metavar="FILE", help="take meshes, noise, seeds, methods and tuning "
+                   "(and tuned values) from a saved session")
+    p.add_argument("--save-session", metavar="FILE",
+                   help="save the benchmark (with tuned values and results) as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar, no tables on stdout")
+
+
+def _cmd_bench(args) -> int:
+    from .bench import (
+        BenchConfig,
+        config_from_session,
+        run_bench,
+        session_from_bench,
+        summary_latex,
+        summary_markdown,
+    )
+    from .pipeline import write_csv
+    from .session import compare_results, load_session, parse_methods, save_session
+    from .tune import DEFAULT_BUDGET
+
+    session = None
+    if args.session is not None:
+        given = [flag for flag, v in (("MESH", args.meshes or None), ("--noise", args.noise),
+                                      ("--noise-model", args.noise_model), ("--seeds", args.seeds),
+                                      ("--methods", args.methods), ("--scan", args.scan or None))
+                 if v is not None]
+        if given:
+            raise UsageError(f"--session fixes meshes, noise, seeds and methods; remove {', '.join(given)}")
+        session = load_session(args.session)
+        cfg = config_from_session(session)
+        if args.tune:
+            cfg.tune = True
+        if args.tune_budget is not None:
+            cfg.tune_budget = args.tune_budget
+    else:
+        if not args.meshes:
+            raise UsageError("the following arguments are required: MESH (or --session FILE)")
+        if args.scan and args.noise is not None:
+            raise UsageError("--noise is not allowed with --scan (real scans get no added noise)")
+        seeds = 3 if args.seeds is None else args.seeds
+        if seeds < 1:
+            raise UsageError(f"--seeds must be at least 1, got {seeds}")
+        cfg = BenchConfig(
+            meshes=list(args.meshes),
+            levels=list(args.noise) if args.noise else [0.5, 0.7],
+            seeds=seeds,
+            methods=parse_methods(args.methods or "all"),
+            noise_model=args.noise_model or "normal",
+            tune=args.tune,
+            tune_budget=DEFAULT_BUDGET if args.tune_budget is None else args.tune_budget,
+            scan=args.scan,
+        )
+    if args.jobs is not None and args.jobs < 1:
+        raise UsageError(f"--jobs must be at least 1, got {args.jobs}")
+    inputs = list(cfg.meshes)
+    if args.csv:
+        _check_writable_target(args.csv, inputs, (".csv",))
+    if args.summary:
+        _check_writable_target(args.summary, inputs, (".md", ".tex", ".txt"))
+    if args.save_session:
+        _check_writable_target(args.save_session, inputs, (".json",))
+
+    def note(msg: str) -> None:
+        if msg.startswith("failed"):
+            print(f"warning: {msg}", file=sys.stderr)
+        elif not args.quiet:
+            print(f"note: {msg}", file=sys.stderr)
+
+    result = run_bench(cfg, jobs=args.jobs, progress=False if args.quiet else None, log=note)
+    if args.csv:
+        write_csv(args.csv, result.rows, protect=inputs)
+    text = summary_markdown(result)
+    if args.summary:
+        from .io import atomic_write
+
+        body = summary_latex(result) if args.summary.lower().endswith(".tex") else text + "\n"
+        with atomic_write(args.summary, protect=inputs, mode="w") as fh:
+            fh.write(body)
+    if session is not None and session.results:
+        matched, diffs = compare_results(session.results, result.rows)
+        for d in diffs[:20]:
+            print(f"warning: not reproduced: {d}", file=sys.stderr)
+        if len(diffs) > 20:
+            print(f"warning: ... and {len(diffs) - 20} more differences", file=sys.stderr)
+        if not diffs and not args.quiet:
+            print(f"session: reproduced {matched}/{len(session.results)} stored results",
+                  file=sys.stderr)
+    if args.save_session:
+        save_session(args.save_session, session_from_bench(result), protect=inputs)
+    if not args.quiet:
+        print(text)
+    return 0
 
 
 def _parse_sets(method, items: Sequence[str]) -> dict:
@@ -68,23 +202,66 @@ def _parse_sets(method, items: Sequence[str]) -> dict:
     return out
 
 
-def _cmd_run(args) -> int:
-    from .pipeline import evaluate, load_case, row_for, write_csv  # noqa: F401
+def _run_inputs(args):
+    """Resolve INPUT, noise, method and parameters from the flags or from ``--session``."""
     from .registry import get_method
+    from .session import MethodSpec, load_session
 
-    method = get_method(args.method)
-    overrides = _parse_sets(method, args.set)
-    method.resolve(args.preset, overrides)  # validate before reading files
+    if args.session is None:
+        if args.input is None:
+            raise UsageError("the following arguments are required: INPUT (or --session FILE)")
+        method = get_method(args.method or "ours")
+        preset = args.preset or "default"
+        overrides = _parse_sets(method, args.set)
+        method.resolve(preset, overrides)  # validate before reading files
+        return (None, args.input, args.clean, args.noise, args.noise_model or "normal",
+                0 if args.seed is None else args.seed, MethodSpec(method.name, preset, overrides))
+    given = [flag for flag, v in (("INPUT", args.input), ("--noise", args.noise),
+                                  ("--clean", args.clean), ("--noise-model", args.noise_model),
+                                  ("--seed", args.seed), ("--preset", args.preset)) if v is not None]
+    if given:
+        raise UsageError(f"--session fixes the input, noise, seed and preset; remove {', '.join(given)}")
+    session = load_session(args.session)
+    if len(session.meshes) > 1 or len(session.noise_levels) > 1 or len(session.seeds) > 1:
+        raise UsageError(f"{args.session}: a benchmark session (several meshes, levels or seeds); "
+                         "use `carpal-denoise bench --session`")
+    specs = session.methods
+    if args.method is not None:
+        specs = [s for s in specs if args.method in (s.name, s.key)]
+        if not specs:
+            names = ", ".join(s.key for s in session.methods)
+            raise UsageError(f"{args.session}: no method {args.method!r}; the session has {names}")
+    if len(specs) > 1:
+        names = ", ".join(s.key for s in specs)
+        raise UsageError(f"{args.session}: has several methods ({names}); choose one with --method")
+    spec = specs[0]
+    method = get_method(spec.name)
+    sets = _parse_sets(method, args.set)
+    if sets:
+        spec = MethodSpec(spec.name, spec.preset, {**spec.params, **sets}, spec.label)
+    spec.resolve()
+    ref = session.mesh
+    return (session if not sets else None, ref.path, ref.clean_path, session.noise_level,
+            session.noise_model, session.seed, spec)
+
+
+def _cmd_run(args) -> int:
+    from .pipeline import evaluate, load_case, write_csv
+
+    session, input_path, clean_path, noise, noise_model, seed, spec = _run_inputs(args)
+    inputs = [input_path, clean_path]
     for path in (args.out, args.csv):
         if path is not None:
-            _check_writable_target(path, [args.input, args.clean])
-    case = load_case(args.input, noise=args.noise, noise_model=args.noise_model, seed=args.seed,
-                     clean_path=args.clean)
+            _check_writable_target(path, inputs)
+    if args.save_session is not None:
+        _check_writable_target(args.save_session, inputs, (".json",))
+    case = load_case(input_path, noise=noise, noise_model=noise_model, seed=seed,
+                     clean_path=clean_path)
     bar = None
     if not args.quiet and sys.stderr.isatty():
         from tqdm import tqdm
 
-        bar = tqdm(total=100, desc=method.name, unit="%", leave=False, file=sys.stderr)
+        bar = tqdm(total=100, desc=spec.name, unit="%", leave=False, file=sys.stderr)
 
     def progress(p):
         if bar is not None:
@@ -92,24 +269,47 @@ def _cmd_run(args) -> int:
             bar.set_postfix_str(p.message[:40], refresh=True)
 
     try:
-        row, result = evaluate(case, method.name, preset=args.preset, overrides=overrides,
+        row, result = evaluate(case, spec.name, preset=spec.preset, overrides=spec.params,
                                callback=progress)
     finally:
         if bar is not None:
             bar.close()
-    protect = [args.input, args.clean]
+    row["preset"] = spec.row_preset
+    protect = inputs
     if args.out:
         from .io import write_mesh
 
         write_mesh(args.out, result.U, case.F, protect=protect)
     if args.csv:
         write_csv(args.csv, [row], protect=protect)
+    if session is not None and session.results:
+        from .session import compare_results
+
+        matched, diffs = compare_results(session.results, [row])
+        for d in diffs:
+            print(f"warning: not reproduced: {d}", file=sys.stderr)
+        if matched and not diffs and not args.quiet:
+            print(f"session: reproduced the stored result of {args.session}", file=sys.stderr)
+    if args.save_session:
+        from .session import Session, save_session
+
+        s = Session.for_run(input_path, methods=[spec], noise_level=noise, noise_model=noise_model,
+                            seed=seed, clean=clean_path)
+        s.results = [row]
+        save_session(args.save_session, s, protect=protect)
     if not args.quiet:
         _print_row(row)
+        if not case.has_truth:
+            from .bench import input_displacement
+
+            d = input_displacement(case, result.U)
+            print("  no ground truth (real scan): Q, timing and displacement from the input only")
+            print(f"{'disp_mean':>14}: {d['mean']:.6g}  (mean |u - input| / bounding-box diagonal)")
+            print(f"{'disp_max':>14}: {d['max']:.6g}  (max |u - input| / bounding-box diagonal)")
     return 0
 
 
-def _check_writable_target(path: str, inputs) -> None:
+def _check_writable_target(path: str, inputs, suffixes: Sequence[str] | None = None) -> None:
     from .io import WRITE_FORMATS
 
     dest = Path(path)
@@ -118,7 +318,8 @@ def _check_writable_target(path: str, inputs) -> None:
             raise UsageError(f"{dest}: refusing to overwrite the input file")
     if not dest.parent.is_dir():
         raise UsageError(f"{dest}: folder {dest.parent} does not exist")
-    if dest.suffix.lower() not in WRITE_FORMATS + (".csv",):
+    allowed = tuple(suffixes) if suffixes is not None else WRITE_FORMATS + (".csv",)
+    if dest.suffix.lower() not in allowed:
         raise UsageError(f"{dest}: unsupported output format {dest.suffix!r}")
 
 
@@ -181,6 +382,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"carpal-denoise {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_run(sub)
+    _add_bench(sub)
     sub.add_parser("methods", help="list every method, its presets and parameters")
     p = sub.add_parser("info", help="report a mesh's size and defects")
     p.add_argument("mesh", metavar="MESH")
@@ -214,6 +416,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             warnings.showwarning = _show_warning
             if args.command == "run":
                 return _cmd_run(args)
+            if args.command == "bench":
+                return _cmd_bench(args)
             if args.command == "methods":
                 return _cmd_methods(args)
             if args.command == "info":

@@ -1,0 +1,714 @@
+"""The benchmark behind ``carpal-denoise bench``: the paper's Tables 1 and 2, with statistics.
+
+Every mesh x noise level x evaluation seed x method runs through
+:func:`denoise.pipeline.evaluate` (so a bench row equals the ``run`` row of the same
+input), in parallel worker processes.  Evaluation seeds are ``0 .. N-1``; tuning
+(``tune=True``) draws its noise with :data:`denoise.tune.TUNE_SEED` instead, and every
+method is then reported twice: at its preset and tuned (CSV ``preset`` column
+``tuned``; the ``params`` cell shows the values).
+
+A run that raises is kept as a row whose metric cells are empty and whose ``params``
+object carries the message under the key ``"_error"``; the summary prints it as failed.
+
+With ``scan=True`` the meshes are real noisy scans: no noise is injected and there is no
+ground truth, so only ``Q``, timing and the per-vertex displacement from the input are
+reported (labelled as such), one run per method.
+
+Example
+-------
+>>> cfg = BenchConfig(["bone.ply"], levels=[0.5], seeds=3,
+...                   methods=parse_methods("none,ours,laplacian"))    # doctest: +SKIP
+>>> result = run_bench(cfg, jobs=2)                                     # doctest: +SKIP
+>>> print(summary_markdown(result))                                     # doctest: +SKIP
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from functools import lru_cache
+
+import numpy as np
+
+from .mesh import MeshError
+from .pipeline import Case, evaluate, load_case
+from .registry import get_method
+from .session import MeshRef, MethodSpec, Session
+from .tune import DEFAULT_BUDGET, TUNE_SEED, TuneResult, search_space, tune
+
+__all__ = [
+    "BenchConfig",
+    "BenchResult",
+    "Record",
+    "run_bench",
+    "input_displacement",
+    "summary_markdown",
+    "summary_latex",
+    "config_from_session",
+    "session_from_bench",
+]
+
+
+@dataclass
+class BenchConfig:
+    """What to run.
+
+    Parameters
+    ----------
+    meshes : sequence of path
+        Clean meshes (noisy scans with ``scan=True``).
+    levels : sequence of float
+        Noise levels (x mean edge length); ignored with ``scan``.
+    seeds : int or sequence of int
+        Evaluation seeds; an int ``N`` means ``0 .. N-1``.
+    methods : sequence of MethodSpec
+    noise_model : str
+    tune : bool
+        Also tune every method with parameters (see :mod:`denoise.tune`).
+    tune_budget : int
+        Evaluations per method, mesh and level.
+    tune_seed : int
+    scan : bool
+        Inputs are real noisy scans without ground truth.
+    tuned : sequence of dict
+        Tuned values to reuse instead of tuning (from a session): entries with
+        ``model``, ``sha256``, ``noise_level``, ``method``, ``preset`` and ``params``.
+    """
+
+    meshes: Sequence
+    levels: Sequence[float] = (0.5, 0.7)
+    seeds: int | Sequence[int] = 3
+    methods: Sequence[MethodSpec] = ()
+    noise_model: str = "normal"
+    tune: bool = False
+    tune_budget: int = DEFAULT_BUDGET
+    tune_seed: int = TUNE_SEED
+    scan: bool = False
+    tuned: Sequence[dict] = ()
+
+    @property
+    def seed_list(self) -> list[int]:
+        if isinstance(self.seeds, int):
+            return list(range(self.seeds))
+        return [int(s) for s in self.seeds]
+
+    @property
+    def level_list(self) -> list[float | None]:
+        return [None] if self.scan else [float(x) for x in self.levels]
+
+    def validate(self) -> list[MeshRef]:
+        """Check everything cheap before any work starts; return the mesh references."""
+        from .io import read_mesh
+        from .noise import NOISE_MODELS
+
+        if not self.meshes:
+            raise MeshError("no mesh given")
+        if not self.methods:
+            raise MeshError("no method given")
+        if self.noise_model not in NOISE_MODELS:
+            raise MeshError(f"unknown noise model {self.noise_model!r}")
+        for s in self.methods:
+            s.resolve()
+        if self.scan:
+            if self.tune:
+                raise MeshError("--tune needs ground truth: it cannot be used on real scans (--scan)")
+        else:
+            if not self.levels:
+                raise MeshError("no noise level given")
+            for lvl in self.levels:
+                if not (math.isfinite(lvl) and lvl >= 0):
+                    raise MeshError(f"noise level must be a finite number >= 0, got {lvl}")
+            seeds = self.seed_list
+            if not seeds:
+                raise MeshError("at least one seed is needed")
+            if self.tune and self.tune_seed in seeds:
+                raise MeshError(f"the tuning seed {self.tune_seed} is one of the evaluation seeds")
+        if self.tune and self.tune_budget < 1:
+            raise MeshError("the tuning budget must be at least 1 evaluation")
+        refs = []
+        for path in self.meshes:
+            read_mesh(path)  # a bad file fails here, before any worker starts
+            refs.append(MeshRef.of(path))
+        return refs
+
+
+@dataclass
+class Record:
+    """One finished run: its CSV row and what the CSV has no column for."""
+
+    row: dict
+    error: str | None = None
+    displacement: dict | None = None  # scans: mean/max displacement from the input
+
+
+@dataclass
+class BenchResult:
+    """Rows in a fixed order (mesh, level, seed, method), tuning results, failures."""
+
+    config: BenchConfig
+    records: list[Record]
+    tuned: list[dict] = field(default_factory=list)  # {"model","sha256","noise_level",...}
+    seconds: float = 0.0
+
+    @property
+    def rows(self) -> list[dict]:
+        return [r.row for r in self.records]
+
+    @property
+    def failures(self) -> list[Record]:
+        return [r for r in self.records if r.error is not None]
+
+
+# ---------------------------------------------------------------- workers
+@lru_cache(maxsize=4)
+def _case(path: str, level: float | None, noise_model: str, seed: int | None) -> Case:
+    return load_case(path, noise=level, noise_model=noise_model, seed=0 if seed is None else seed)
+
+
+def input_displacement(case: Case, U: np.ndarray) -> dict:
+    """Per-vertex displacement of a result from its *input* (no ground truth needed).
+
+    Returns
+    -------
+    dict
+        ``mean`` and ``max`` of ``|u_i - v_i|`` divided by the input's bounding-box
+        diagonal, and ``per_vertex`` (absolute, ``(n,)``).
+    """
+    d = np.linalg.norm(np.asarray(U) - case.noisy, axis=1)
+    diag = float(np.linalg.norm(case.noisy.max(axis=0) - case.noisy.min(axis=0))) or 1.0
+    return {"mean": float(d.mean() / diag), "max": float(d.max() / diag), "per_vertex": d}
+
+
+def _failure_row(case: Case, spec: MethodSpec, message: str, seconds: float) -> dict:
+    try:
+        params = spec.resolve()
+    except MeshError:
+        params = dict(spec.params)
+    params["_error"] = message
+    nan = float("nan")
+    return {
+        "model": case.model, "vertices": len(case.noisy), "faces": len(case.F),
+        "noise_model": case.noise_model or "",
+        "noise_level": "" if case.noise_level is None else case.noise_level,
+        "seed": "" if case.seed is None else case.seed,
+        "method": spec.name, "preset": spec.row_preset,
+        "params": json.dumps(params, sort_keys=True, default=str),
+        "Eo_deg": nan, "Ef": nan, "Q": nan, "mean_dist": nan, "hausdorff": nan,
+        "volume_change": nan, "flipped": "", "seconds": seconds, "iterations": 0,
+    }
+
+
+_WARM: set[str] = set()
+# a regular octahedron: the smallest closed mesh every method accepts
+_OCTA_V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+_OCTA_F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
+                    [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]], np.int64)
+
+
+def _warm_up(name: str) -> None:
+    """Run a method once per process on an octahedron, untimed.
+
+    Methods import heavy modules (open3d) on first use; without this the first timed
+    run in each worker would include that import in its seconds (Table 2).
+    """
+    if name in _WARM:
+        return
+    _WARM.add(name)
+    try:
+        get_method(name).run(_OCTA_V, _OCTA_F)
+    except Exception:  # a warm-up failure is not a result; the real run reports it
+        pass
+
+
+def _eval_job(job: dict) -> Record:
+    """Worker: one method on one case; exceptions of the method become a failure row."""
+    _warm_up(job["name"])
+    seed = None if job["scan"] else job["seed"]
+    case = _case(job["path"], job["level"], job["noise_model"], seed)
+    if job["scan"]:
+        case = Case(case.model, case.F, case.noisy, None, None, None, None, case.topology)
+    spec = MethodSpec(job["name"], job["preset"], job["params"], job["label"])
+    if job.get("error"):
+        return Record(_failure_row(case, spec, job["error"], 0.0), job["error"])
+    t0 = time.perf_counter()
+    try:
+        row, result = evaluate(case, spec.name, preset=spec.preset, overrides=spec.params)
+    except Exception as exc:  # a failing method is reported, not fatal
+        msg = f"{type(exc).__name__}: {exc}"
+        return Record(_failure_row(case, spec, msg, time.perf_counter() - t0), msg)
+    row["preset"] = spec.row_preset
+    disp = None
+    if job["scan"]:
+        d = input_displacement(case, result.U)
+        disp = {"mean": d["mean"], "max": d["max"]}
+    return Record(row, None, disp)
+
+
+def _tune_job(job: dict) -> dict:
+    """Worker: tune one method on one (mesh, level); the result as JSON or an error."""
+    case = _case(job["path"], job["level"], job["noise_model"], 0)
+    try:
+        res = tune(job["name"], case, preset=job["preset"], budget=job["budget"],
+                   seed=job["tune_seed"])
+    except Exception as exc:
+        return {"error": f"tuning failed: {type(exc).__name__}: {exc}"}
+    return {"result": res.to_json()}
+
+
+class _Inline:
+    """Executor running each job at submit time (``jobs=1``: no processes)."""
+
+    def submit(self, fn, *args):
+        fut: cf.Future = cf.Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:  # re-raised by result()
+            fut.set_exception(exc)
+        return fut
+
+    def shutdown(self, wait=True, cancel_futures=False):
+        pass
+
+
+# ------------------------------------------------------------------- run
+def _tuned_key(model: str, sha: str, level: float | None, spec: MethodSpec) -> tuple:
+    return (model, sha, None if level is None else float(level), spec.name, spec.preset)
+
+
+def run_bench(
+    config: BenchConfig,
+    *,
+    jobs: int | None = 1,
+    progress: bool | None = None,
+    log: Callable[[str], None] | None = None,
+) -> BenchResult:
+    """Run a benchmark.
+
+    Parameters
+    ----------
+    config : BenchConfig
+    jobs : int, optional
+        Worker processes (``None``: one per CPU).  ``1`` runs everything in this process.
+    progress : bool, optional
+        tqdm bar on stderr; ``None``: only when stderr is a terminal.
+    log : callable, optional
+        Receives one-line notes (tuning results, failures).
+
+    Returns
+    -------
+    BenchResult
+    """
+    t_start = time.perf_counter()
+    refs = config.validate()
+    levels, seeds = config.level_list, ([None] if config.scan else config.seed_list)
+    jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
+    say = log or (lambda _msg: None)
+    reuse = {}
+    for t in config.tuned:
+        key = (t["model"], t["sha256"], None if t.get("noise_level") is None
+               else float(t["noise_level"]), t["method"], t.get("preset", "default"))
+        reuse[key] = t
+    base = {"noise_model": config.noise_model, "scan": config.scan}
+
+    def eval_job(mi, level, seed, spec, error=None):
+        return {**base, "path": refs[mi].path, "level": level, "seed": seed, "name": spec.name,
+                "preset": spec.preset, "params": dict(spec.params), "label": spec.label,
+                "error": error}
+
+    # jobs: (order key, kind, payload)
+    tune_jobs, eval_jobs = [], []
+    tuned_out: list[dict] = []
+    pending_tuned: dict[tuple, tuple] = {}
+    for mi, ref in enumerate(refs):
+        for li, level in enumerate(levels):
+            for si, spec in enumerate(config.methods):
+                for ki, seed in enumerate(seeds):
+                    eval_jobs.append(((mi, li, ki, si, 0), eval_job(mi, level, seed, spec)))
+                if not config.tune or not search_space(get_method(spec.name)):
+                    continue
+                key = _tuned_key(ref.model, ref.sha256, level, spec)
+                ctx = (mi, li, si, level, spec)
+                if key in reuse:
+                    t = reuse[key]
+                    tuned_out.append(dict(t, reused=True))
+                    tspec = MethodSpec(spec.name, spec.preset, dict(t["params"]),
+                                       "tuned" if spec.preset == "default" else f"{spec.preset}+tuned")
+                    for ki, seed in enumerate(seeds):
+                        eval_jobs.append(((mi, li, ki, si, 1), eval_job(mi, level, seed, tspec)))
+                    say(f"{ref.model} noise {level}: {spec.name} uses the session's tuned values")
+                else:
+                    pending_tuned[key] = ctx
+                    tune_jobs.append((key, {**base, "path": ref.path, "level": level,
+                                            "name": spec.name, "preset": spec.preset,
+                                            "budget": config.tune_budget,
+                                            "tune_seed": config.tune_seed}))
+    total = len(tune_jobs) * (1 + len(seeds)) + len(eval_jobs)
+    bar = None
+    if progress or (progress is None and sys.stderr.isatty()):
+        from tqdm import tqdm
+
+        bar = tqdm(total=total, desc="bench", unit="run", file=sys.stderr, leave=False)
+    if jobs == 1:
+        pool = _Inline()
+    else:
+        pool = cf.ProcessPoolExecutor(max_workers=jobs,
+                                      mp_context=multiprocessing.get_context("spawn"))
+    records: dict[tuple, Record] = {}
+    futures: dict[cf.Future, tuple] = {}
+    try:
+        for key, job in tune_jobs:
+            futures[pool.submit(_tune_job, job)] = ("tune", key)
+        for order, job in eval_jobs:
+            futures[pool.submit(_eval_job, job)] = ("eval", order)
+        while futures:
+            done, _ = cf.wait(list(futures), return_when=cf.FIRST_COMPLETED)
+            for fut in done:
+                kind, key = futures.pop(fut)
+                out = fut.result()
+                if bar is not None:
+                    bar.update(1)
+                if kind == "eval":
+                    records[key] = out
+                    if out.error:
+                        r = out.row
+                        say(f"failed: {r['model']} noise {r['noise_level']} seed {r['seed']} "
+                            f"{r['method']}/{r['preset']}: {out.error}")
+                    continue
+                mi, li, si, level, spec = pending_tuned[key]
+                label = "tuned" if spec.preset == "default" else f"{spec.preset}+tuned"
+                if "error" in out:
+                    err = out["error"]
+                    tspec = MethodSpec(spec.name, spec.preset, {}, label)
+                    say(f"{refs[mi].model} noise {level}: {spec.name}: {err}")
+                    tuned_out.append({"model": refs[mi].model, "sha256": refs[mi].sha256,
+                                      "noise_level": level, "method": spec.name,
+                                      "preset": spec.preset, "params": {}, "error": err})
+                else:
+                    res = TuneResult.from_json(out["result"])
+                    tspec = res.spec()
+                    say(f"{refs[mi].model} noise {level}: {res.describe()}")
+                    tuned_out.append({"model": refs[mi].model, "sha256": refs[mi].sha256,
+                                      "noise_level": level, "method": spec.name,
+                                      "preset": spec.preset, "params": res.params,
+                                      "changed": res.changed, "tuning_Ef": [res.baseline, res.best],
+                                      "evaluations": res.evaluations, "budget": res.budget,
+                                      "stopped": res.stopped, "seed": res.seed,
+                                      "seconds": res.seconds})
+                    err = None
+                for ki, seed in enumerate(seeds):
+                    job = eval_job(mi, level, seed, tspec, error=err)
+                    futures[pool.submit(_eval_job, job)] = ("eval", (mi, li, ki, si, 1))
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    pool.shutdown(wait=True)
+    ordered = [records[k] for k in sorted(records, key=lambda k: (k[0], k[1], k[3], k[4], k[2]))]
+    tuned_out.sort(key=lambda t: (t["model"], t["noise_level"] or 0.0, t["method"], t["preset"]))
+    return BenchResult(config, ordered, tuned_out, time.perf_counter() - t_start)
+
+
+# ------------------------------------------------------------- sessions
+def config_from_session(session: Session) -> BenchConfig:
+    """The benchmark a session describes (meshes must be clean unless no levels are given)."""
+    if any(m.clean_path for m in session.meshes):
+        raise MeshError("bench sessions take clean meshes; this one has a noisy input with a "
+                        "clean reference (use run --session)")
+    tune_cfg = session.tune or {}
+    return BenchConfig(
+        meshes=[m.path for m in session.meshes],
+        levels=list(session.noise_levels),
+        seeds=list(session.seeds),
+        methods=[s for s in session.methods if s.label is None],
+        noise_model=session.noise_model,
+        tune=bool(session.tune),
+        tune_budget=int(tune_cfg.get("budget", DEFAULT_BUDGET)),
+        tune_seed=int(tune_cfg.get("seed", TUNE_SEED)),
+        scan=not session.noise_levels,
+        tuned=list(session.tuned),
+    )
+
+
+def session_from_bench(result: BenchResult) -> Session:
+    """A session that reproduces ``result`` (tuned values included, so no re-tuning)."""
+    cfg = result.config
+    return Session(
+        meshes=[MeshRef.of(p) for p in cfg.meshes],
+        noise_model=cfg.noise_model,
+        noise_levels=[] if cfg.scan else [float(x) for x in cfg.levels],
+        seeds=[] if cfg.scan else cfg.seed_list,
+        methods=list(cfg.methods),
+        tune={"budget": cfg.tune_budget, "seed": cfg.tune_seed} if cfg.tune else None,
+        tuned=[{k: t[k] for k in ("model", "sha256", "noise_level", "method", "preset", "params")}
+               for t in result.tuned if not t.get("error")],
+        results=result.rows,
+    )
+
+
+# -------------------------------------------------------------- summary
+def _ok(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _stats(values: Iterable) -> tuple[float, float, int]:
+    xs = np.array([float(v) for v in values if _ok(v)], dtype=np.float64)
+    if xs.size == 0:
+        return math.nan, math.nan, 0
+    sd = float(xs.std(ddof=1)) if xs.size > 1 else math.nan
+    return float(xs.mean()), sd, int(xs.size)
+
+
+def _groups(records: Sequence[Record]) -> list[tuple[tuple, list[tuple[tuple, list[Record]]]]]:
+    """[(model, vertices, faces, noise_model, level), [((method, preset), records)]] in order."""
+    out: dict[tuple, dict[tuple, list[Record]]] = {}
+    for rec in records:
+        r = rec.row
+        g = (r["model"], r["vertices"], r["faces"], r["noise_model"], r["noise_level"])
+        out.setdefault(g, {}).setdefault((r["method"], r["preset"]), []).append(rec)
+    return [(g, list(ms.items())) for g, ms in out.items()]
+
+
+_FMT = {"Eo_deg": "{:.2f}", "Ef": "{:.4f}", "Q": "{:.4f}", "disp_mean": "{:.3e}",
+        "disp_max": "{:.3e}", "sec_iter": "{:.3g}", "seconds": "{:.3g}"}
+
+
+@dataclass
+class _Cell:
+    mean: float
+    sd: float
+    n: int
+    total: int
+    best: bool = False
+
+    def text(self, fmt: str, pm: str) -> str:
+        if self.n == 0:
+            return "failed"
+        s = fmt.format(self.mean)
+        if math.isfinite(self.sd):
+            s += f" {pm} " + fmt.format(self.sd)
+        if self.n < self.total:
+            s += f" ({self.n}/{self.total} ok)"
+        return s
+
+
+def _table1(records: Sequence[Record], scan: bool) -> list[dict]:
+    """Per group: columns, header, rows of cells, failure notes."""
+    tables = []
+    for (model, nv, nf, nmodel, level), methods in _groups(records):
+        cols = ("Q", "disp_mean", "disp_max") if scan else ("Eo_deg", "Ef", "Q")
+        rows, notes = [], []
+        for (method, preset), recs in methods:
+            cells = {}
+            for c in cols:
+                if c.startswith("disp_"):
+                    vals = [r.displacement[c[5:]] for r in recs if r.displacement]
+                else:
+                    vals = [r.row[c] for r in recs]
+                mean, sd, n = _stats(vals)
+                cells[c] = _Cell(mean, sd, n, len(recs))
+            rows.append({"method": method, "preset": preset, "cells": cells, "n": len(recs)})
+            errors = sorted({r.error for r in recs if r.error})
+            for e in errors:
+                k = sum(1 for r in recs if r.error == e)
+                notes.append(f"{method}/{preset} failed on {k}/{len(recs)} runs: {e}")
+        for c in cols:
+            if c.startswith("disp_"):
+                continue  # moving the input less is not better or worse: not ranked
+            ranked = [r["cells"][c] for r in rows if r["method"] != "none" and r["cells"][c].n]
+            if ranked:
+                low = min(cell.mean for cell in ranked)
+                for cell in ranked:
+                    cell.best = cell.mean == low
+        seeds = sorted({r.row["seed"] for _, rs in methods for r in rs if r.row["seed"] != ""})
+        tables.append({"model": model, "vertices": nv, "faces": nf, "noise_model": nmodel,
+                       "level": level, "scan": scan, "cols": cols, "rows": rows, "notes": notes,
+                       "seeds": seeds})
+    return tables
+
+
+_HEAD = {"Eo_deg": "Eo (deg)", "Ef": "Ef", "Q": "Q",
+         "disp_mean": "mean displacement from input / diag",
+         "disp_max": "max displacement from input / diag"}
+
+
+def _caption(t: dict) -> str:
+    head = f"{t['model']} ({t['vertices']:,} V / {t['faces']:,} F)"
+    if t["scan"]:
+        return head + " — real scan, no ground truth: Q and displacement from the input only"
+    seeds = t["seeds"]
+    srange = f"seeds {seeds[0]}–{seeds[-1]}" if len(seeds) > 1 else f"seed {seeds[0]}" if seeds else ""
+    return f"{head} — {t['noise_model']} noise {t['level']} — mean ± sd over {len(seeds)} {srange}"
+
+
+def _table2(records: Sequence[Record]) -> list[dict]:
+    per: dict[tuple, dict[tuple, list[dict]]] = {}
+    for rec in records:
+        r = rec.row
+        if rec.error:
+            continue
+        per.setdefault((r["model"], r["vertices"], r["faces"]), {}).setdefault(
+            (r["method"], r["preset"]), []).append(r)
+    out = []
+    for (model, nv, nf), methods in per.items():
+        rows = []
+        for (method, preset), rs in methods.items():
+            its = [int(r["iterations"]) for r in rs]
+            spi = [r["seconds"] / r["iterations"] for r in rs if int(r["iterations"]) > 0]
+            rows.append({"method": method, "preset": preset, "sec_iter": _stats(spi),
+                         "iterations": (min(its), max(its)), "seconds": _stats(r["seconds"] for r in rs),
+                         "n": len(rs)})
+        out.append({"model": model, "vertices": nv, "faces": nf, "rows": rows})
+    return out
+
+
+def _pm_text(stats: tuple, fmt: str, pm: str) -> str:
+    mean, sd, n = stats
+    if n == 0:
+        return "–"
+    s = fmt.format(mean)
+    return s + (f" {pm} " + fmt.format(sd) if math.isfinite(sd) else "")
+
+
+def _params_text(params: dict) -> str:
+    def f(v):
+        if isinstance(v, float):
+            return f"{v:.4g}"
+        return "auto" if v is None else str(v)
+
+    return ", ".join(f"{k}={f(v)}" for k, v in sorted(params.items())) or "(preset kept)"
+
+
+def summary_markdown(result: BenchResult) -> str:
+    """Tables 1 and 2 (and the tuned values) as Markdown; best per column in bold."""
+    lines = ["## Table 1 — denoising quality", ""]
+    if result.config.scan:
+        lines.append("Real scans: there is no clean mesh, so no error against ground truth is "
+                     "reported. Q: Eq. 22 (ideal 0.577, lower is better); displacement: how far "
+                     "each method moved the input's vertices, divided by the input's "
+                     "bounding-box diagonal (a measure of change, not of error, so not ranked). "
+                     "**Bold**: lowest mean Q (the `none` row is not ranked).")
+    else:
+        lines.append("Lower is better in every column; **bold** marks the best mean per column "
+                     "(the `none` row, the input itself, is not ranked). Eo: mean face-normal "
+                     "angle to the clean mesh in degrees; Ef: Eq. 21; Q: Eq. 22 (ideal 0.577).")
+    lines.append("")
+    for t in _table1(result.records, result.config.scan):
+        lines.append(f"**{_caption(t)}**")
+        lines.append("")
+        lines.append("| method | preset | " + " | ".join(_HEAD[c] for c in t["cols"]) + " |")
+        lines.append("|---|---|" + "---:|" * len(t["cols"]))
+        for r in t["rows"]:
+            cells = []
+            for c in t["cols"]:
+                cell = r["cells"][c]
+                txt = cell.text(_FMT[c], "±")
+                cells.append(f"**{txt}**" if cell.best else txt)
+            lines.append(f"| {r['method']} | {r['preset']} | " + " | ".join(cells) + " |")
+        for n in t["notes"]:
+            lines.append(f"\n- {n}")
+        lines.append("")
+    lines += ["## Table 2 — run time", ""]
+    lines.append("Seconds of the method alone per iteration (its own notion: outer iterations "
+                 "for `ours`, passes or rounds for the baselines), mean ± sd over all runs of the "
+                 "model; wall times measured while other runs shared the CPU.")
+    lines.append("")
+    for t in _table2(result.records):
+        lines.append(f"**{t['model']} ({t['vertices']:,} V / {t['faces']:,} F)**")
+        lines.append("")
+        lines.append("| method | preset | s / iteration | iterations | s / run | runs |")
+        lines.append("|---|---|---:|---:|---:|---:|")
+        for r in t["rows"]:
+            lo, hi = r["iterations"]
+            its = f"{lo}" if lo == hi else f"{lo}–{hi}"
+            lines.append(f"| {r['method']} | {r['preset']} | {_pm_text(r['sec_iter'], _FMT['sec_iter'], '±')}"
+                         f" | {its} | {_pm_text(r['seconds'], _FMT['seconds'], '±')} | {r['n']} |")
+        lines.append("")
+    if result.tuned:
+        cfg = result.config
+        lines += ["## Tuned parameters", ""]
+        lines.append(f"Searched on noise seed {cfg.tune_seed} (evaluation seeds "
+                     f"{', '.join(map(str, cfg.seed_list))}), objective Ef, at most "
+                     f"{cfg.tune_budget} evaluations per method, mesh and level.")
+        lines.append("")
+        lines.append("| model | noise | method | from preset | changed values | Ef on tuning seed | "
+                     "evaluations |")
+        lines.append("|---|---:|---|---|---|---|---|")
+        for t in result.tuned:
+            if t.get("error"):
+                lines.append(f"| {t['model']} | {t['noise_level']} | {t['method']} | {t['preset']} | "
+                             f"{t['error']} | – | – |")
+                continue
+            if t.get("reused"):
+                changed = _params_text(t["params"])
+                lines.append(f"| {t['model']} | {t['noise_level']} | {t['method']} | {t['preset']} | "
+                             f"{changed} (from session) | – | – |")
+                continue
+            b, a = t["tuning_Ef"]
+            lines.append(f"| {t['model']} | {t['noise_level']} | {t['method']} | {t['preset']} | "
+                         f"{_params_text(t['changed'])} | {b:.4f} → {a:.4f} | "
+                         f"{t['evaluations']}/{t['budget']} ({t['stopped']}) |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _tex(s: str) -> str:
+    s = s.replace("\\", "\0")
+    for a, b in (("_", r"\_"), ("%", r"\%"), ("&", r"\&"), ("#", r"\#"), ("{", r"\{"),
+                 ("}", r"\}"), ("–", "--"), ("—", "---"), ("±", r"$\pm$")):
+        s = s.replace(a, b)
+    return s.replace("\0", r"\textbackslash{}")
+
+
+def summary_latex(result: BenchResult) -> str:
+    """Tables 1 and 2 as LaTeX (booktabs); best per column in bold."""
+    out = ["% carpal-denoise bench: Table 1 (quality) and Table 2 (run time); needs booktabs", ""]
+    for t in _table1(result.records, result.config.scan):
+        cols = t["cols"]
+        out.append(r"\begin{table}[ht]\centering")
+        out.append(r"\caption{" + _tex(_caption(t)) + "}")
+        out.append(r"\begin{tabular}{ll" + "r" * len(cols) + "}")
+        out.append(r"\toprule")
+        heads = {"Eo_deg": r"$E_o$ (deg)", "Ef": r"$E_f$", "Q": r"$Q$",
+                 "disp_mean": "mean disp./diag", "disp_max": "max disp./diag"}
+        out.append("Method & Preset & " + " & ".join(heads[c] for c in cols) + r" \\")
+        out.append(r"\midrule")
+        for r in t["rows"]:
+            cells = []
+            for c in cols:
+                cell = r["cells"][c]
+                txt = cell.text(_FMT[c], r"$\pm$")
+                cells.append(r"\textbf{" + txt + "}" if cell.best else txt)
+            out.append(f"{_tex(r['method'])} & {_tex(r['preset'])} & " + " & ".join(cells) + r" \\")
+        out.append(r"\bottomrule")
+        out.append(r"\end{tabular}")
+        for n in t["notes"]:
+            out.append("% " + n.replace("\n", " "))
+        out.append(r"\end{table}")
+        out.append("")
+    out.append(r"\begin{table}[ht]\centering")
+    out.append(r"\caption{Seconds per iteration and iteration counts (mean $\pm$ sd over runs).}")
+    out.append(r"\begin{tabular}{lrrllrr}")
+    out.append(r"\toprule")
+    out.append(r"Model & $|V|$ & $|F|$ & Method & Preset & s/iteration & iterations \\")
+    out.append(r"\midrule")
+    for t in _table2(result.records):
+        for r in t["rows"]:
+            lo, hi = r["iterations"]
+            its = f"{lo}" if lo == hi else f"{lo}--{hi}"
+            spi = _pm_text(r["sec_iter"], _FMT["sec_iter"], r"$\pm$")
+            out.append(f"{_tex(t['model'])} & {t['vertices']} & {t['faces']} & {_tex(r['method'])} & "
+                       f"{_tex(r['preset'])} & {spi} & {its} " + r"\\")
+    out.append(r"\bottomrule")
+    out.append(r"\end{tabular}")
+    out.append(r"\end{table}")
+    return "\n".join(out) + "\n"
+

@@ -12,8 +12,10 @@ Stable API (other baselines import it):
   (sharing a vertex or an edge) as flat, row-sorted ``rows``/``cols`` pair arrays plus a
   CSR ``indptr``: per-pair weights ``w`` turn into ``sum_j w_ij x_j`` with
   :meth:`FaceNeighbourhood.weighted_sum`.
+- :func:`edge_adjacent_face_pairs` -- faces sharing an edge, fast on manifold meshes.
 - :func:`mean_adjacent_centroid_distance` -- the usual spatial scale of face filters.
-- :func:`vertex_rings` -- the k-ring pattern of the vertex graph.
+- :func:`vertex_rings` -- the k-ring pattern of the vertex graph; :func:`vertex_ring_pairs`
+  the same as unordered pairs ``i < j``.
 - :class:`NormalMatcher`, :func:`match_normals` -- move vertices so that the faces take
   prescribed normals (the vertex update of Sun et al. 2007 / Zheng et al. 2011).
 - :func:`unit_rows` -- rows scaled to unit length, zero rows kept zero.
@@ -36,6 +38,7 @@ from denoise.geometry import Topology
 __all__ = [
     "FaceNeighbourhood",
     "NormalMatcher",
+    "edge_adjacent_face_pairs",
     "face_area_vectors",
     "face_centroids",
     "face_neighbourhood",
@@ -43,6 +46,7 @@ __all__ = [
     "mean_adjacent_centroid_distance",
     "unit_rows",
     "vertex_normals_fast",
+    "vertex_ring_pairs",
     "vertex_rings",
 ]
 
@@ -206,6 +210,33 @@ def face_neighbourhood(
     return _cached(topology, ("faces", kind, include_self), build)
 
 
+def edge_adjacent_face_pairs(topology: Topology) -> np.ndarray:
+    """Pairs of distinct faces sharing an edge, ``(P, 2)`` (cached).
+
+    The same set as :attr:`denoise.geometry.Topology.face_adjacency_edge` (possibly in
+    another order); on meshes whose edges have at most two faces it is read off the
+    sorted face-edge table instead of a sparse product, several times faster.
+    """
+
+    def build() -> np.ndarray:
+        fe = topology.face_edges
+        counts = topology.edge_face_count
+        ok = fe >= 0
+        own = np.sort(np.where(ok, fe, -1 - np.arange(3)), axis=1)
+        twice = (own[:, 1:] == own[:, :-1]).any()  # a face using one edge twice
+        if len(counts) and (counts.max() > 2 or twice):
+            return topology.face_adjacency_edge
+        e = fe[ok]
+        f = np.broadcast_to(np.arange(topology.n_faces)[:, None], fe.shape)[ok]
+        order = np.argsort(e, kind="stable")
+        e, f = e[order], f[order]
+        same = e[1:] == e[:-1]
+        pairs = np.stack([f[:-1][same], f[1:][same]], axis=1)
+        return pairs[pairs[:, 0] != pairs[:, 1]]
+
+    return _cached(topology, ("edge-pairs",), build)
+
+
 def mean_adjacent_centroid_distance(V: np.ndarray, F: np.ndarray, topology: Topology) -> float:
     """Mean distance between the centroids of edge-adjacent faces.
 
@@ -213,7 +244,7 @@ def mean_adjacent_centroid_distance(V: np.ndarray, F: np.ndarray, topology: Topo
     back to the mean edge length when no two faces share an edge, and to 1 for a mesh
     with no edge at all.
     """
-    p = topology.face_adjacency_edge
+    p = edge_adjacent_face_pairs(topology)
     if len(p):
         C = face_centroids(V, F)
         d = np.linalg.norm(C[p[:, 0]] - C[p[:, 1]], axis=1)
@@ -249,6 +280,25 @@ def vertex_rings(topology: Topology, rings: int) -> sp.csr_matrix:
         return R
 
     return _cached(topology, ("rings", rings), build)
+
+
+def vertex_ring_pairs(topology: Topology, rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """Unordered pairs ``(i, j)``, ``i < j``, of vertices within ``rings`` edges (cached).
+
+    Returns two read-only int32 arrays (``int32`` halves the memory traffic of the
+    gathers they drive; meshes have far fewer than 2**31 vertices), sorted by ``i``.
+    """
+
+    def build():
+        R = vertex_rings(topology, rings)
+        rows = np.repeat(np.arange(topology.n_vertices), np.diff(R.indptr))
+        keep = R.indices > rows
+        i, j = rows[keep].astype(np.int32), R.indices[keep].astype(np.int32)
+        i.setflags(write=False)
+        j.setflags(write=False)
+        return i, j
+
+    return _cached(topology, ("ring-pairs", int(rings)), build)
 
 
 class NormalMatcher:

@@ -32,7 +32,7 @@ import numpy as np
 
 from denoise.registry import Method, Param, Progress, register
 
-from ._common import vertex_normals_fast, vertex_rings
+from ._common import vertex_normals_fast, vertex_ring_pairs
 
 __all__ = ["bilateral_mesh_denoising"]
 
@@ -84,41 +84,62 @@ def bilateral_mesh_denoising(V, F, *, topology, sigma_c, sigma_s, iterations, ri
         yield Progress(1.0, "no edges: nothing to smooth")
         return U, {"iterations": 0, "mean_neighbours": 0.0}
     sc = float(sigma_c) * edge
-    radius2 = (2.0 * sc) ** 2
-    R = vertex_rings(topology, int(rings))
-    cols = R.indices.astype(np.int64)
-    cnt = np.diff(R.indptr)
-    rows = np.repeat(np.arange(n), cnt)
-    fixed_ss = None if sigma_s is None else float(sigma_s) * edge
+    radius2 = np.float32((2.0 * sc) ** 2)
+    gc = np.float32(-0.5 / (sc * sc))
+    fixed_g = None if sigma_s is None else np.float32(-0.5 / (float(sigma_s) * edge) ** 2)
+    # Unordered pairs (i < j): t2 is symmetric, and the heights of both directions are
+    # h_ij = n_i . (u_j - u_i) and h_ji = -n_j . (u_j - u_i).  Pairwise work is done in
+    # float32 on coordinates centred at the mesh centroid (errors ~1e-6 edge lengths);
+    # sums and the update in float64.
+    r, c = vertex_ring_pairs(topology, int(rings))
+    P = len(r)
+    d, t2, hij, hji, tmp = (np.empty(P, np.float32) for _ in range(5))
+
+    def both(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Per-vertex sum of ``a`` over pairs by ``i`` plus ``b`` over pairs by ``j``."""
+        return np.bincount(r, a, minlength=n) + np.bincount(c, b, minlength=n)
+
     neighbours = 0.0
     for it in range(int(iterations)):
         N = vertex_normals_fast(U, F, topology)
-        # per pair (i = row, j = col): t2 = ||u_j - u_i||^2, h = n_i . (u_j - u_i);
-        # coordinate by coordinate on 1-D arrays, which is much faster than (P, 3) gathers
-        t2 = np.zeros(len(cols))
-        h = np.zeros(len(cols))
+        Ut = np.ascontiguousarray((U - U.mean(axis=0)).T, dtype=np.float32)
+        Nt = np.ascontiguousarray(N.T, dtype=np.float32)
+        t2[:] = 0.0
+        hij[:] = 0.0
+        hji[:] = 0.0
         for k in range(3):
-            u = np.ascontiguousarray(U[:, k])
-            d = np.take(u, cols)
-            d -= np.repeat(u, cnt)
-            t2 += d * d
-            d *= np.repeat(np.ascontiguousarray(N[:, k]), cnt)
-            h += d
+            np.take(Ut[k], c, out=d)
+            np.take(Ut[k], r, out=tmp)
+            d -= tmp
+            np.multiply(d, d, out=tmp)
+            t2 += tmp
+            np.take(Nt[k], r, out=tmp)
+            tmp *= d
+            hij += tmp
+            np.take(Nt[k], c, out=tmp)
+            tmp *= d
+            hji -= tmp
         inside = t2 < radius2
-        hin = np.where(inside, h, 0.0)
+        hij *= inside
+        hji *= inside
         # the vertex itself counts: one more sample with h = 0 and weight 1
-        count = np.bincount(rows, inside, minlength=n) + 1.0
-        if fixed_ss is None:
-            mean = np.bincount(rows, hin, minlength=n) / count
-            var = np.bincount(rows, hin * hin, minlength=n) / count - mean * mean
+        ins = inside.astype(np.float64)
+        count = both(ins, ins) + 1.0
+        if fixed_g is None:
+            mean = both(hij, hji) / count
+            var = both(hij * hij, hji * hji) / count - mean * mean
             ss = np.maximum(np.sqrt(np.maximum(var, 0.0)), 1e-12 * edge)
-            inv_ss2 = np.repeat(0.5 / (ss * ss), cnt)
+            g = (-0.5 / (ss * ss)).astype(np.float32)
+            gi, gj = np.take(g, r), np.take(g, c)
         else:
-            inv_ss2 = 0.5 / (fixed_ss * fixed_ss)
-        w = np.exp(-(0.5 / (sc * sc)) * t2 - inv_ss2 * hin * hin)
-        w *= inside
-        num = np.bincount(rows, w * hin, minlength=n)
-        den = np.bincount(rows, w, minlength=n) + 1.0
+            gi = gj = fixed_g
+        base = gc * t2
+        wij = np.exp(base + gi * hij * hij)
+        wij *= inside
+        wji = np.exp(base + gj * hji * hji)
+        wji *= inside
+        num = both(wij * hij, wji * hji)
+        den = both(wij, wji) + 1.0
         U = U + N * (num / den)[:, None]
         neighbours = float(count.mean() - 1.0)
         yield Progress((it + 1) / iterations, f"bilateral pass {it + 1}/{iterations}", it + 1)

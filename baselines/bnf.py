@@ -75,45 +75,61 @@ def filter_face_normals(
     nb = face_neighbourhood(topology, neighbours, include_self=False)
     rows, cols, indptr = nb.upper
     m = topology.n_faces
-    N = face_normals(V, F)
+    N64 = face_normals(V, F)
     area = face_areas(V, F)
     C = face_centroids(V, F)
     sc = float(sigma_c) * mean_adjacent_centroid_distance(V, F, topology)
-    cnt = np.diff(indptr)
+    r32, c32 = rows.astype(np.int32), cols.astype(np.int32)
     # symmetric spatial weight per unordered pair, from the (fixed) noisy centroids
     dc2 = np.zeros(len(cols))
     for k in range(3):
-        c = np.ascontiguousarray(C[:, k])
-        d = np.take(c, cols)
-        d -= np.repeat(c, cnt)
+        ck = np.ascontiguousarray(C[:, k])
+        d = np.take(ck, cols)
+        d -= np.take(ck, rows)
         dc2 += d * d
-    spatial = np.exp(-0.5 * dc2 / (sc * sc))
-    S = sp.csr_matrix((spatial.copy(), cols, indptr), shape=(m, m))
-    inv2ss = 0.5 / (float(sigma_s) ** 2)
-    X = np.empty((m, 4))
+    spatial = np.exp(-0.5 * dc2 / (sc * sc)).astype(np.float32)
+    # The loop runs in float32: weights need ~1e-6 relative accuracy, and the normals
+    # differ from a float64 run by ~1e-2 degrees at most after 20 passes.
+    S = sp.csr_matrix((spatial.copy(), c32, indptr.astype(np.int32)), shape=(m, m))
+    g = -0.5 / float(sigma_s) ** 2
+    a2, b2 = np.float32(-2.0 * g), np.float32(2.0 * g)  # exponent g*(2 - 2 dot) = a2*dot + b2
+    w, tmp, tmp2 = (np.empty(len(cols), np.float32) for _ in range(3))
+    X = np.empty((m, 4), np.float32)
     X[:, 3] = area
+    a32 = area.astype(np.float32)[:, None]
+    N = N64.astype(np.float32)
     for it in range(int(iterations)):
-        # ||n_i - n_j||^2 = |n_i|^2 + |n_j|^2 - 2 n_i.n_j; the pairwise part in float32
-        # (weights need ~1e-6 relative accuracy, not 1e-16), accumulation in float64
-        N32 = N.astype(np.float32)
-        dot = np.zeros(len(cols), dtype=np.float32)
-        for k in range(3):
-            nk = np.ascontiguousarray(N32[:, k])
-            dot += np.take(nk, cols) * np.repeat(nk, cnt)
-        q = np.einsum("ij,ij->i", N32, N32)
-        if np.all(q > 0.5):  # all unit (the usual case): skip two gathers
-            r2 = 2.0 - 2.0 * dot
-        else:  # zero normals of degenerate faces
-            r2 = np.take(q, cols) + np.repeat(q, cnt) - 2.0 * dot
-        S.data = spatial * np.exp(-np.float32(inv2ss) * np.maximum(r2, 0.0))
-        X[:, :3] = N * area[:, None]
-        Y = S @ X + S.T @ X  # sum_j s_ij A_j [n_j, 1] over the symmetric pattern
-        new = unit_rows(Y[:, :3])
+        Nt = np.ascontiguousarray(N.T)
+        np.take(Nt[0], c32, out=w)
+        np.take(Nt[0], r32, out=tmp)
+        w *= tmp
+        for k in (1, 2):
+            np.take(Nt[k], c32, out=tmp)
+            np.take(Nt[k], r32, out=tmp2)
+            tmp *= tmp2
+            w += tmp
+        q = np.einsum("ij,ij->i", N, N)
+        if np.all(q > 0.5):  # all unit (the usual case): ||n_i - n_j||^2 = 2 - 2 n_i.n_j
+            w *= a2
+            w += b2
+        else:  # zero normals (degenerate faces): |n_i|^2 + |n_j|^2 - 2 n_i.n_j
+            w *= np.float32(-2.0)
+            w += np.take(q, r32)
+            w += np.take(q, c32)
+            np.maximum(w, 0.0, out=w)
+            w *= np.float32(g)
+        np.exp(w, out=w)
+        w *= spatial
+        S.data = w
+        np.multiply(N, a32, out=X[:, :3])
+        Y = S @ X
+        Y += S.T @ X  # sum_j s_ij A_j [n_j, 1] over the symmetric pattern
+        new = unit_rows(Y[:, :3].astype(np.float64)).astype(np.float32)
         lost = ~(np.einsum("ij,ij->i", new, new) > 0)
         new[lost] = N[lost]
         N = new
         yield it + 1
-    return N
+    return unit_rows(N.astype(np.float64))
 
 
 def bilateral_normal_filtering(

@@ -307,3 +307,14 @@ def test_vertex_rings_match_adjacency():
     A1 = _pattern(A)
     expected = (A1 | ((A1.astype(int) @ A1.astype(int)) > 0)) & ~np.eye(len(V), dtype=bool)
     np.testing.assert_array_equal(R2, expected)
+
+
+@pytest.mark.parametrize("mesh", ["sphere", "cube", "plane", "awkward"])
+def test_edge_adjacent_face_pairs_match_topology(mesh):
+    from baselines._common import edge_adjacent_face_pairs
+
+    V, F = {"sphere": lambda: icosphere(2), "cube": lambda: cube(5),
+            "plane": lambda: grid_plane(6), "awkward": _awkward}[mesh]()
+    topo = Topology(F, len(V))
+    fast = {tuple(sorted(p)) for p in edge_adjacent_face_pairs(topo).tolist()}
+    assert fast == {tuple(p) for p in topo.face_adjacency_edge.tolist()}

@@ -282,6 +282,8 @@ class MainWindow(QMainWindow):
 
     def open_mesh(self, path=None) -> None:
         """Load ``path`` (the default bone when ``None``) in the background."""
+        if self._closing:
+            return
         self.status_label.setText(f"reading {path or default_mesh_path().name}…")
         self.runner.cancel_all()
         self.runner.start("load", load_job, path, priority=100)
@@ -456,6 +458,8 @@ class MainWindow(QMainWindow):
         self._debounce.start()
 
     def _run_pending(self) -> None:
+        if self._closing:
+            return
         if self._noise_pending:
             self._noise_pending = False
             self._pending.clear()
@@ -662,8 +666,10 @@ class MainWindow(QMainWindow):
         self._closing = True
         self._debounce.stop()
         self._render_timer.stop()
-        self.runner.cancel_all()
-        if not self.runner.wait(10000):
-            print("warning: a method did not stop within 10 s", file=sys.stderr)
-        self.grid.close_plotter()
-        super().closeEvent(event)
+        try:
+            self.runner.cancel_all()
+            if not self.runner.wait(10000):
+                print("warning: a method did not stop within 10 s", file=sys.stderr)
+        finally:
+            self.grid.close_plotter()
+            super().closeEvent(event)

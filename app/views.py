@@ -264,6 +264,7 @@ class ComparisonGrid(QWidget):
         numpy.ndarray, shape (h, w, 3 or 4), uint8
         """
         p = self.plotter
+        self.render()  # pyvista's screenshot reads the last frame
         img = p.screenshot(None, transparent_background=transparent, scale=int(scale),
                            return_img=True)
         if key is None:
@@ -284,8 +285,13 @@ class ComparisonGrid(QWidget):
         return out
 
     def close_plotter(self) -> None:
-        """Release the render window (before the widget goes away)."""
+        """Release the render window (before the widget goes away).
+
+        The interactor is hidden first: a visible one would still be painted, after
+        its render window is finalized, while the window closes (a crash).
+        """
         if self.plotter is not None:
+            self.plotter.hide()
             self.plotter.close()
         self.meshes.clear()
         self.actors.clear()

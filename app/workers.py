@@ -8,6 +8,7 @@ Workers never touch VTK: results travel to the GUI thread as signal arguments.
 
 from __future__ import annotations
 
+import contextlib
 import traceback
 from collections.abc import Callable, Generator
 
@@ -98,6 +99,7 @@ class JobRunner(QObject):
         self.cancel(key)
         self._token += 1
         worker = create_worker(func, *args, _start_thread=False, _ignore_errors=True)
+        worker.setAutoDelete(False)  # Python owns it (``_workers``), so tryTake stays safe
         relay = _Relay(self, key, self._token, worker)
         self._live[key] = (self._token, worker, relay)
         if isinstance(worker, GeneratorWorker):
@@ -114,7 +116,10 @@ class JobRunner(QObject):
         if entry is not None:
             _, worker, relay = entry
             worker.quit()
-            if self.pool.tryTake(worker):  # never started: no signal will come
+            taken = False
+            with contextlib.suppress(RuntimeError):  # the C++ side may be gone already
+                taken = self.pool.tryTake(worker)
+            if taken:  # never started: no signal will come
                 self._workers.discard(worker)
                 relay.deleteLater()
             self._check_idle()

@@ -446,3 +446,42 @@ __all__ += [
     "mean_edge_length",
     "rowdot",
 ]
+
+
+def cg_solve(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, *, rtol: float = 1e-8):
+    """Solve the SPD system ``A X = B`` column by column by Jacobi-preconditioned CG.
+
+    Parameters
+    ----------
+    A : scipy.sparse.csr_matrix, shape (n, n)
+        Symmetric positive definite, positive diagonal.
+    B, X0 : numpy.ndarray, shape (n, k)
+        Right-hand sides and initial guesses.
+    rtol : float
+        Relative residual at which each column stops.
+
+    Returns
+    -------
+    X : numpy.ndarray, shape (n, k)
+    iterations : int
+        Largest number of CG iterations over the columns.
+    """
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    d = A.diagonal()
+    inv = np.divide(1.0, d, out=np.ones_like(d), where=d > 0)
+    M = LinearOperator(A.shape, matvec=lambda x: inv * x)
+    X = np.empty_like(B, dtype=np.float64)
+    worst = 0
+    for k in range(B.shape[1]):
+        count = [0]
+
+        def tick(_x, count=count):
+            count[0] += 1
+
+        X[:, k], _ = cg(A, B[:, k], x0=X0[:, k], rtol=rtol, atol=0.0, M=M, maxiter=5000, callback=tick)
+        worst = max(worst, count[0])
+    return X, worst
+
+
+__all__ += ["cg_solve"]

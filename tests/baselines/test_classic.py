@@ -318,3 +318,24 @@ def test_edge_adjacent_face_pairs_match_topology(mesh):
     topo = Topology(F, len(V))
     fast = {tuple(sorted(p)) for p in edge_adjacent_face_pairs(topo).tolist()}
     assert fast == {tuple(p) for p in topo.face_adjacency_edge.tolist()}
+
+
+def test_normal_matcher_step_formula():
+    """Lifting one vertex of a flat grid by delta: every face around it has centroid
+    height delta/3 and target normal +z, so one step moves it by -2/3 delta (Eq. 10)."""
+    from baselines._common import NormalMatcher
+
+    V, F = grid_plane(7)
+    topo = Topology(F, len(V))
+    k = 24  # an interior vertex
+    U = V.copy()
+    U[k, 2] = 0.3
+    target = np.tile([0.0, 0.0, 1.0], (len(F), 1))
+    step = NormalMatcher(F, target, topology=topo).step(U)
+    np.testing.assert_allclose(step[k], [V[k, 0], V[k, 1], 0.3 - 0.2], atol=1e-12)
+    others = np.arange(len(V)) != k
+    touching = np.zeros(len(V), bool)
+    touching[F[(F == k).any(axis=1)].ravel()] = True
+    # neighbours are pulled up a little, everything else stays
+    assert (step[touching & others, 2] > 0).all()
+    np.testing.assert_array_equal(step[~touching], U[~touching])

@@ -1,0 +1,198 @@
+"""Feature preservation and speed of the feature-preserving baselines (gnf, rmd, msal).
+
+What ``benchmarks/quality.py`` (the generic registry benchmark) does not measure:
+
+* **Sharp edges.**  ``Eo_edge`` is the mean face-normal angle error over the faces that
+  touch a sharp edge of the clean mesh (dihedral angle >= ``--sharp`` degrees, 30 by
+  default), next to the mean over all faces.  A method "keeps sharp edges" when its
+  ``Eo_edge`` is lower than Laplacian smoothing's; since Laplacian smoothing blurs edges
+  more the longer it runs, we compare with its best iteration count (``lap*``: the
+  minimum ``Eo_edge`` over 1, 2, 5, 10 and 20 iterations of uniform Laplacian smoothing,
+  lambda = 0.5, computed here, not the registry's Open3D filter).
+* **Time per iteration** of ``rmd`` (the paper of Salim & Ben Hamza quotes 2.2-2.6 s per
+  iteration for RMD on 14k-vertex bones) and cold/warm ``gnf`` times on the bones.
+
+Every number is measured on this machine at run time; timings are medians over the
+seeds (the machine is shared; single runs are noisy).
+
+Usage::
+
+    python benchmarks/bench_feature.py                      # CAD models, 0.5 and 0.7, 3 seeds
+    python benchmarks/bench_feature.py --meshes ../shared/data/cad/fandisk.obj --seeds 1
+    python benchmarks/bench_feature.py --timing             # rmd / gnf timing on the bones
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from denoise.geometry import Topology, face_normals  # noqa: E402
+from denoise.io import read_mesh  # noqa: E402
+from denoise.metrics import compute_metrics, face_angle_error  # noqa: E402
+from denoise.noise import add_noise  # noqa: E402
+from denoise.registry import get_method, method_names  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+CAD = [str(DATA / "cad" / "*.obj"), str(DATA / "cad" / "*.off")]
+BONES = str(DATA / "bones" / "ControlSample1_R_*.ply")
+LAPLACIAN_ITERATIONS = (1, 2, 5, 10, 20)
+
+
+def sharp_faces(V: np.ndarray, F: np.ndarray, topology: Topology, degrees: float) -> np.ndarray:
+    """Indices of the faces touching an edge whose clean dihedral angle is >= ``degrees``."""
+    p = topology.face_adjacency_edge
+    if len(p) == 0:
+        return np.zeros(0, np.int64)
+    n = face_normals(V, F)
+    cos = np.einsum("ij,ij->i", n[p[:, 0]], n[p[:, 1]])
+    return np.unique(p[cos <= np.cos(np.radians(degrees))].ravel())
+
+
+def uniform_laplacian_runs(Vn, topology, iterations=LAPLACIAN_ITERATIONS, lam=0.5):
+    """``{k: U}`` after ``k`` steps of uniform Laplacian smoothing (isolated vertices kept)."""
+    A = topology.adjacency.copy()
+    A.data[:] = 1.0
+    deg = np.asarray(A.sum(axis=1)).ravel()
+    free = deg > 0
+    out, U = {}, Vn.copy()
+    for k in range(1, max(iterations) + 1):
+        avg = (A @ U) / np.where(free, deg, 1.0)[:, None]
+        U = np.where(free[:, None], U + lam * (avg - U), U)
+        if k in iterations:
+            out[k] = U.copy()
+    return out
+
+
+def feature_rows(meshes, levels, seeds, methods, sharp, log=sys.stderr):
+    """One dict per (mesh, level, seed, method), ``lap*`` included."""
+    rows = []
+    for path in meshes:
+        V, F = read_mesh(path)
+        topo = Topology(F, len(V))
+        faces = sharp_faces(V, F, topo, sharp)
+        for level in levels:
+            for seed in seeds:
+                Vn = add_noise(V, F, level, model="normal", seed=seed, topology=topo)
+                runs = uniform_laplacian_runs(Vn, topo)
+                errs = {k: face_angle_error(V, U, F) for k, U in runs.items()}
+                best = min(errs, key=lambda k: errs[k][faces].mean() if len(faces) else 0.0)
+                rows.append(dict(mesh=path.stem, level=level, seed=seed,
+                                 method=f"lap*({best})", Eo=float(errs[best].mean()),
+                                 Eo_edge=float(errs[best][faces].mean()) if len(faces) else np.nan,
+                                 Ef=np.nan, Q=np.nan, seconds=np.nan, sharp_faces=len(faces)))
+                for name in methods:
+                    res = get_method(name).run(Vn, F, topology=Topology(F, len(V)))
+                    err = face_angle_error(V, res.U, F)
+                    met = compute_metrics(V, res.U, F, topology=topo)
+                    rows.append(dict(mesh=path.stem, level=level, seed=seed, method=name,
+                                     Eo=float(err.mean()),
+                                     Eo_edge=float(err[faces].mean()) if len(faces) else np.nan,
+                                     Ef=met.Ef, Q=met.Q, seconds=res.seconds,
+                                     sharp_faces=len(faces)))
+                    print(f"{path.stem} {level} s{seed} {name}: Eo {err.mean():.2f} "
+                          f"edge {rows[-1]['Eo_edge']:.2f} ({res.seconds:.2f} s)",
+                          file=log, flush=True)
+    return rows
+
+
+def _fmean(xs):
+    xs = [x for x in xs if np.isfinite(x)]
+    return statistics.fmean(xs) if xs else float("nan")
+
+
+def _fmedian(xs):
+    xs = [x for x in xs if np.isfinite(x)]
+    return statistics.median(xs) if xs else float("nan")
+
+
+def feature_table(rows) -> str:
+    groups = defaultdict(list)
+    order = []
+    for r in rows:
+        method = "lap*" if r["method"].startswith("lap*") else r["method"]
+        key = (r["mesh"], r["level"], method)
+        if key not in groups:
+            order.append(key)
+        groups[key].append(r)
+    lines = ["| mesh | noise | method | Eo (deg) | Eo sharp-edge faces (deg) | Ef | Q "
+             "| seconds (median) | runs |", "|---|---|---|---|---|---|---|---|---|"]
+    for key in order:
+        g = groups[key]
+        lines.append(
+            f"| {key[0]} | {key[1]} | {key[2]} | {_fmean([r['Eo'] for r in g]):.2f} "
+            f"| {_fmean([r['Eo_edge'] for r in g]):.2f} | {_fmean([r['Ef'] for r in g]):.4f} "
+            f"| {_fmean([r['Q'] for r in g]):.3f} | {_fmedian([r['seconds'] for r in g]):.3f} "
+            f"| {len(g)} |"
+        )
+    return "\n".join(lines)
+
+
+def timing_table(meshes, seeds, log=sys.stderr) -> str:
+    """Cold and warm medians of gnf, rmd (and per rmd iteration) at noise 0.5."""
+    lines = ["| mesh | V | method | cold s (median) | warm s (median) | per iteration (warm) |",
+             "|---|---|---|---|---|---|"]
+    for path in meshes:
+        V, F = read_mesh(path)
+        for name in ("gnf", "rmd", "msal"):
+            m = get_method(name)
+            cold, warm, its = [], [], 1
+            for seed in seeds:
+                Vn = add_noise(V, F, 0.5, model="normal", seed=seed)
+                topo = Topology(F, len(V))
+                a = m.run(Vn, F, topology=topo)
+                b = m.run(Vn, F, topology=topo)
+                cold.append(a.seconds)
+                warm.append(b.seconds)
+                its = max(1, b.iterations)
+                print(f"{path.stem} {name} s{seed}: {a.seconds:.2f} / {b.seconds:.2f} s",
+                      file=log, flush=True)
+            w = statistics.median(warm)
+            lines.append(f"| {path.stem} | {len(V)} | {name} | {statistics.median(cold):.2f} "
+                         f"| {w:.2f} | {w / its:.3f} ({its} it.) |")
+    return "\n".join(lines)
+
+
+def expand(patterns):
+    out = []
+    for pat in patterns:
+        out += [Path(p) for p in sorted(glob.glob(pat))] if any(c in pat for c in "*?[") else [Path(pat)]
+    return out
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--meshes", nargs="+", default=CAD)
+    ap.add_argument("--levels", default="0.5,0.7")
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--methods", default="gnf,rmd,msal,laplacian,taubin,bilateral,bnf")
+    ap.add_argument("--sharp", type=float, default=30.0, help="dihedral threshold, degrees")
+    ap.add_argument("--timing", action="store_true", help="gnf/rmd/msal timing on the bones")
+    args = ap.parse_args(argv)
+    seeds = list(range(args.seeds))
+    if args.timing:
+        print(timing_table(expand([BONES]), seeds))
+        return 0
+    known = set(method_names())
+    methods = [m for m in args.methods.split(",") if m and m in known]
+    levels = [float(x) for x in args.levels.split(",") if x.strip()]
+    rows = feature_rows(expand(args.meshes), levels, seeds, methods, args.sharp)
+    print(f"# sharp edges: clean dihedral >= {args.sharp:g} deg; mean metrics over seeds "
+          f"{seeds}; median seconds; lap* = uniform Laplacian at its best iteration count")
+    print()
+    print(feature_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

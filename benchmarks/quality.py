@@ -7,8 +7,10 @@ here knows about any particular method: the list comes from the registry.
 
 Timing.  ``seconds`` (cold) is the method's own time (:attr:`Result.seconds`) on a fresh
 :class:`Topology`, so it includes building every connectivity structure the method needs;
-``warm`` is a second run on the same topology, the situation of a GUI slider change.  The
-table quotes **medians**: the machine is shared and single runs are noisy.  Runs are
+``warm`` is a second run on the same topology, the situation of a GUI slider change;
+``cpu`` is the process CPU time of the cold run (less sensitive to other processes on a
+shared machine than wall time, but it counts all threads of multi-threaded libraries).
+The table quotes **medians**: the machine is shared and single runs are noisy.  Runs are
 sequential (one process), so methods do not compete with each other.
 
 Usage::
@@ -20,7 +22,7 @@ Usage::
 
 ``--seeds N`` means seeds ``0 .. N-1``; ``--seeds 4,7`` lists them.  The Markdown table
 goes to stdout, progress to stderr, every run to the CSV (``--csv``; the project's CSV
-columns plus ``seconds_warm``).
+columns plus ``seconds_warm`` and ``cpu_seconds``).
 """
 
 from __future__ import annotations
@@ -81,8 +83,31 @@ def expand_meshes(patterns: list[str]) -> list[Path]:
     return paths
 
 
+def warm_up(methods, sets) -> None:
+    """Run every method once on a small sphere, untimed.
+
+    Methods may import heavy libraries lazily (``laplacian`` and ``taubin`` import open3d
+    on first use, ~1 s); that one-off cost per process is kept out of the table.
+    """
+    import numpy as np
+
+    from denoise.noise import add_noise
+
+    t = (1.0 + 5**0.5) / 2.0
+    V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],
+                  [0, -1, -t], [0, 1, -t], [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1]],
+                 float)
+    F = np.array([[0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11], [1, 5, 9],
+                  [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8], [3, 9, 4], [3, 4, 2],
+                  [3, 2, 6], [3, 6, 8], [3, 8, 9], [4, 9, 5], [2, 4, 11], [6, 2, 10],
+                  [8, 6, 7], [9, 8, 1]])
+    Vn = add_noise(V, F, 0.1, seed=0)
+    for name in methods:
+        get_method(name).run(Vn, F, **sets.get(name, {}))
+
+
 def run(meshes, levels, seeds, methods, sets, noise_model, log=sys.stderr):
-    """Every run's CSV row (a dict), with ``seconds_warm`` added."""
+    """Every run's CSV row (a dict), with ``seconds_warm`` and ``cpu_seconds`` added."""
     rows = []
     total = len(meshes) * len(levels) * len(seeds) * len(methods)
     k = 0
@@ -96,10 +121,13 @@ def run(meshes, levels, seeds, methods, sets, noise_model, log=sys.stderr):
                     m = get_method(name)
                     over = sets.get(name, {})
                     topo = Topology(case.F, len(case.noisy))
+                    c0 = time.process_time()
                     cold = m.run(case.noisy, case.F, topology=topo, **over)
+                    cpu = time.process_time() - c0
                     warm = m.run(case.noisy, case.F, topology=topo, **over)
                     row = row_for(case, cold)
                     row["seconds_warm"] = warm.seconds
+                    row["cpu_seconds"] = cpu
                     rows.append(row)
                     k += 1
                     print(f"[{k}/{total}] {path.stem} {level} s{seed} {name}: "
@@ -130,8 +158,8 @@ def summary(rows, keys=("method", "noise_level")) -> str:
         order.sort(key=lambda t: t[i])  # stable: first-seen order within a level
     head = [k.replace("noise_level", "noise").replace("model", "mesh") for k in keys]
     lines = ["| " + " | ".join(head) + " | Eo (deg) | Ef | Q | seconds (median) "
-             "| warm s (median) | runs |",
-             "|" + "---|" * (len(keys) + 6)]
+             "| warm s (median) | cpu s (median) | runs |",
+             "|" + "---|" * (len(keys) + 7)]
     for key in order:
         g = groups[key]
         cells = [str(x) for x in key]
@@ -141,6 +169,7 @@ def summary(rows, keys=("method", "noise_level")) -> str:
             f"{_mean([r['Q'] for r in g]):.3f}",
             f"{statistics.median(r['seconds'] for r in g):.3f}",
             f"{statistics.median(r['seconds_warm'] for r in g):.3f}",
+            f"{statistics.median(r['cpu_seconds'] for r in g):.3f}",
             str(len(g)),
         ]
         lines.append("| " + " | ".join(cells) + " |")
@@ -151,9 +180,9 @@ def write_rows(path: Path, rows) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path, "w", newline="") as fh:
         w = csv.writer(fh, lineterminator="\n")
-        w.writerow([*CSV_COLUMNS, "seconds_warm"])
+        w.writerow([*CSV_COLUMNS, "seconds_warm", "cpu_seconds"])
         for r in rows:
-            w.writerow([*format_row(r), repr(r["seconds_warm"])])
+            w.writerow([*format_row(r), repr(r["seconds_warm"]), repr(r["cpu_seconds"])])
 
 
 def main(argv=None) -> int:
@@ -186,6 +215,7 @@ def main(argv=None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
+    warm_up(methods, sets)
     rows = run(meshes, levels, seeds, methods, sets, args.noise_model)
     write_rows(args.csv, rows)
     print(f"# {len(meshes)} meshes x levels {levels} x seeds {seeds} "

@@ -192,6 +192,78 @@ def _cmd_bench(args) -> int:
     return 0
 
 
+def _add_figures(sub) -> None:
+    from .noise import NOISE_MODELS
+
+    p = sub.add_parser(
+        "figures",
+        help="Figures 1, 3, 6-8, 9-13 of the paper for one mesh, as PNG",
+        description=(
+            "Figure 1: sparsity of the normalized Laplacian L = I - W (ours, paper preset); "
+            "Figure 3: the mesh coloured by eigenvectors of L; Figures 6-8: clean, noisy and "
+            "every method side by side with the same magnified region; Figures 9-13: per-face "
+            "L2 face-normal errors (sorted curves, histograms). With --noise, MESH is clean and "
+            "noise is injected; without, MESH is a real scan (no ground truth: displacement "
+            "from the input instead of errors)."
+        ),
+    )
+    p.add_argument("mesh", metavar="MESH")
+    p.add_argument("--out", required=True, metavar="DIR", help="folder for the PNG files (created)")
+    p.add_argument("--noise", type=float, metavar="L", help="noise level x mean edge length")
+    p.add_argument("--noise-model", default="normal", choices=list(NOISE_MODELS))
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
+    p.add_argument("--methods", metavar="LIST",
+                   help="comma list of NAME or NAME:PRESET, or all (default: all but none)")
+    p.add_argument("--inset", metavar="X,Y,Z,R",
+                   help="magnified region: centre and radius in mesh units (default: automatic)")
+    p.add_argument("--eigenvectors", metavar="LIST", default="2,8,15,20",
+                   help="eigenvectors of Figure 3, 1-based (default: 2,8,15,20)")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+
+
+def _floats(text: str, count: int | None, what: str) -> list[float]:
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise UsageError(f"{what} expects comma-separated numbers, got {text!r}") from None
+    if count is not None and len(vals) != count:
+        raise UsageError(f"{what} expects {count} comma-separated numbers, got {text!r}")
+    return vals
+
+
+def _cmd_figures(args) -> int:
+    from .figures import make_figures
+    from .pipeline import load_case
+    from .session import parse_methods
+
+    inset = None
+    if args.inset is not None:
+        x, y, z, r = _floats(args.inset, 4, "--inset")
+        if not r > 0:
+            raise UsageError(f"--inset radius must be positive, got {r}")
+        inset = ((x, y, z), r)
+    which = [int(v) for v in _floats(args.eigenvectors, None, "--eigenvectors")]
+    if not which or min(which) < 1:
+        raise UsageError("--eigenvectors are numbered from 1")
+    specs = None
+    if args.methods is not None:
+        specs = [s for s in parse_methods(args.methods)
+                 if not (args.methods.strip() == "all" and s.name == "none")]
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise UsageError(f"{out}: exists and is not a folder")
+    if not out.parent.is_dir():
+        raise UsageError(f"{out}: folder {out.parent} does not exist")
+    case = load_case(args.mesh, noise=args.noise, noise_model=args.noise_model, seed=args.seed)
+    out.mkdir(exist_ok=True)
+    log = None if args.quiet else (lambda m: print(f"note: {m}", file=sys.stderr))
+    paths = make_figures(case, out, methods=specs, inset=inset, which=which, log=log)
+    if not args.quiet:
+        for name, path in paths.items():
+            print(f"{name}: {path}")
+    return 0
+
+
 def _parse_sets(method, items: Sequence[str]) -> dict:
     out = {}
     for item in items:
@@ -383,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     _add_run(sub)
     _add_bench(sub)
+    _add_figures(sub)
     sub.add_parser("methods", help="list every method, its presets and parameters")
     p = sub.add_parser("info", help="report a mesh's size and defects")
     p.add_argument("mesh", metavar="MESH")
@@ -418,6 +491,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return _cmd_run(args)
             if args.command == "bench":
                 return _cmd_bench(args)
+            if args.command == "figures":
+                return _cmd_figures(args)
             if args.command == "methods":
                 return _cmd_methods(args)
             if args.command == "info":

@@ -452,9 +452,13 @@ class MainWindow(QMainWindow):
             self._script_exports()
 
     def _slot_edited(self, key: str) -> None:
-        self.runner.cancel(f"slot:{key}")  # stale now; a new run starts after the pause
         self.table_model.set_label(key, self.state.slot(key).method, self.state.slot(key).preset)
-        self._pending.add(key)
+        if self._debounce.isActive() or self._noise_pending or self.state.case is None:
+            # within a drag: the run starts when the slider rests for DEBOUNCE_MS
+            self.runner.cancel(f"slot:{key}")
+            self._pending.add(key)
+        else:  # first change after a rest: start at once (superseding any stale run)
+            self._start_slot(key, priority=50)
         self._debounce.start()
 
     def _run_pending(self) -> None:

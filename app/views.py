@@ -84,7 +84,8 @@ class ComparisonGrid(QWidget):
         self.meshes: dict[str, pv.PolyData] = {}
         self.actors: dict[str, pv.Actor] = {}
         self.titles: dict[str, object] = {}
-        self.lut = pv.LookupTable(cmap="viridis")
+        self._cmap = "viridis"
+        self.lut = pv.LookupTable(cmap=self._cmap)
         self.lut.scalar_range = (0.0, 1.0)
         self.scalar_bar = None
         self.mode = "shaded"
@@ -102,8 +103,10 @@ class ComparisonGrid(QWidget):
             self.plotter.close()
             self.plotter.setParent(None)
             self.plotter.deleteLater()
+        # auto_update=False: no periodic re-render (5 per second by default, each a
+        # full-grid software render); this widget renders when something changed.
         p = QtInteractor(self, shape=shape, multi_samples=self._multi_samples, border=True,
-                         border_color="#555555", border_width=1)
+                         border_color="#555555", border_width=1, auto_update=False)
         p.setAcceptDrops(False)  # the main window takes dropped files
         p.iren.clear_key_event_callbacks()  # the window's shortcuts replace pyvista's keys
         p.set_background(BACKGROUND)
@@ -184,8 +187,9 @@ class ComparisonGrid(QWidget):
     def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str) -> None:
         """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``."""
         self.mode = mode
-        if cmap is not None:
+        if cmap is not None and cmap != self._cmap:
             self.lut.apply_cmap(cmap, n_values=256)
+            self._cmap = cmap
         lo, hi = float(clim[0]), float(clim[1])
         self.lut.scalar_range = (lo, hi if hi > lo else lo + 1e-12)
         colored = COLOR_MODES.get(mode) is not None

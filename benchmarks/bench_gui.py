@@ -1,0 +1,129 @@
+"""Viewer responsiveness benchmark (a script, not a timed test).
+
+1. Launch to first frame: wall time from starting ``python -m app`` (default bone)
+   to the first drawn frame with the mesh, over several launches.
+2. Slider change -> redrawn ``ours`` view: time from moving one of ``ours``'s sliders
+   to the end of the render that shows the new result, on a mesh of about 15k vertices
+   (the default bone), with only ``ours`` enabled.  The method's own seconds are
+   reported beside it, so GUI overhead and solver time can be told apart.
+
+Needs an X display (run under ``xvfb-run`` or set ``DISPLAY``).  Timings on a shared
+machine are noisy: the medians are the numbers to quote.
+
+Usage::
+
+    python benchmarks/bench_gui.py [--launches 5] [--changes 10] [--mesh PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+LAUNCH_TARGET_S = 3.0
+REDRAW_TARGET_MS = 150.0
+
+
+def bench_launch(n: int, mesh: str | None) -> list[float]:
+    """Seconds from process start to the first frame, ``n`` launches."""
+    out = []
+    cmd = [sys.executable, "-m", "app", "--quit-after-first-frame"] + ([mesh] if mesh else [])
+    for _ in range(n):
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+        for line in proc.stdout:
+            if line.startswith("first-frame"):
+                out.append(time.perf_counter() - t0)
+                break
+        proc.wait(60)
+    return out
+
+
+def bench_redraw(n: int, mesh: str | None) -> tuple[list[float], list[float], int]:
+    """Milliseconds slider -> redraw of ``ours`` and the method's own milliseconds."""
+    from PySide6.QtCore import QEventLoop, QSettings, QTimer
+    from PySide6.QtWidgets import QApplication
+
+    from app.main_window import MainWindow, ViewerOptions
+
+    _app = QApplication.instance() or QApplication([])  # noqa: F841 - kept alive
+    settings = QSettings(str(Path("/tmp") / "carpal-bench-gui.ini"), QSettings.Format.IniFormat)
+    win = MainWindow(ViewerOptions(mesh=Path(mesh) if mesh else None, methods="ours:default",
+                                   size=(1400, 900)), settings=settings)
+    win.show()
+
+    def wait_for(signal, timeout_ms=120000, check=None):
+        loop = QEventLoop()
+        got = []
+
+        def on(*args):
+            if check is None or check(*args):
+                got.append(args)
+                loop.quit()
+
+        signal.connect(on)
+        QTimer.singleShot(timeout_ms, loop.quit)
+        loop.exec()
+        signal.disconnect(on)
+        if not got:
+            raise TimeoutError(f"no {signal} within {timeout_ms} ms")
+
+    wait_for(win.all_finished)
+    key = "ours:default"
+    panel = win.method_panels[key]
+    spec = panel.slot.spec
+    names = [p.name for p in spec.params if p.kind == "float" and not p.optional]
+    name = "bandwidth_scale" if "bandwidth_scale" in names else names[0]
+    editor = panel.editors[name]
+    base = panel.slot.values()[name]
+    total, method = [], []
+    for i in range(n):
+        value = base * (1.1 if i % 2 == 0 else 1.0)
+        t0 = time.perf_counter()
+        if editor.spin is not None:
+            editor.spin.setValue(value)  # the log editor's box; moves the slider too
+        else:
+            editor.slider.setValue(value)
+        wait_for(win.slot_finished, check=lambda k: k == key)
+        total.append(1000 * (time.perf_counter() - t0))
+        method.append(1000 * win.state.results[key].row["seconds"])
+    vertices = win.state.mesh.report.vertices
+    win.close()
+    return total, method, vertices
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--launches", type=int, default=5)
+    ap.add_argument("--changes", type=int, default=10)
+    ap.add_argument("--mesh", help="mesh for both parts (default: the embedded bone)")
+    ap.add_argument("--json", help="also write the numbers as JSON here")
+    args = ap.parse_args(argv)
+    sys.path.insert(0, str(ROOT))
+
+    launch = bench_launch(args.launches, args.mesh)
+    med_launch = statistics.median(launch)
+    print(f"launch to first frame: median {med_launch:.2f} s over {len(launch)} "
+          f"(min {min(launch):.2f}, max {max(launch):.2f}); target <= {LAUNCH_TARGET_S} s")
+
+    total, method, nv = bench_redraw(args.changes, args.mesh)
+    med_total, med_method = statistics.median(total), statistics.median(method)
+    print(f"slider -> redrawn ours view ({nv} vertices): median {med_total:.0f} ms over "
+          f"{len(total)} (min {min(total):.0f}, max {max(total):.0f}); ours itself median "
+          f"{med_method:.0f} ms, GUI overhead ~{med_total - med_method:.0f} ms; "
+          f"target <= {REDRAW_TARGET_MS:.0f} ms")
+    if args.json:
+        Path(args.json).write_text(json.dumps({
+            "launch_s": launch, "redraw_ms": total, "ours_ms": method, "vertices": nv,
+        }, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

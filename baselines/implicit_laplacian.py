@@ -5,12 +5,17 @@ umbrella operator ``L = I - D^-1 A`` of the mesh graph (``A`` the vertex adjacen
 ``D`` the valences): one backward Euler step of length ``lam`` of the diffusion
 ``du/dt = -L u`` (Desbrun, Meyer, Schroeder & Barr 1999, with uniform weights).  The
 system is solved in its symmetric form ``(D + lam (D - A)) u = D v``, which is
-symmetric positive definite, by Jacobi-preconditioned conjugate gradients
-(``scipy.sparse.linalg.cg``, warm-started at the current coordinates, relative residual
-``rtol``).  The preconditioned matrix has its spectrum in ``[1, 1 + 2 lam]``, so CG
-converges in a few tens of iterations; on a 20k-vertex bone this is several times faster
-than a sparse LU factorisation (``splu``/``spsolve``), which gives the same result to
-``~1e-9`` relative.
+symmetric positive definite, by Jacobi-preconditioned conjugate gradients on the three
+coordinates at once (warm-started at the current coordinates; each coordinate stops at
+relative residual ``rtol``).  The preconditioned matrix has its spectrum in
+``[1, 1 + 2 lam]``, so CG converges in a few tens of iterations.
+
+Why not ``scipy.sparse.linalg.cg`` or ``spsolve``: both give the same result (to ~1e-9
+relative; ``spsolve`` is tested against), but ``cg`` takes its inner products through
+OpenBLAS, which starts threads for long vectors; on a shared two-core machine that turned
+a 0.06 s CPU job into 5-13 s of wall time on the 19k-vertex ulna.  This solver uses
+sparse products and ``einsum`` only (no BLAS), and a sparse LU (``splu``) is about five
+times slower than it on a 20k-vertex bone.
 
 Vertices without an edge have ``D = 0``; their row is replaced by ``u_i = v_i``, so they
 stay where they are.  The simplest global baseline: no feature preservation, shrinks.
@@ -20,12 +25,11 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.sparse as sp
-import scipy.sparse.linalg as spla
 
 from denoise.mesh import MeshError
 from denoise.registry import Method, Param, Progress, register
 
-__all__ = ["implicit_laplacian", "fairing_matrix"]
+__all__ = ["block_pcg", "fairing_matrix", "implicit_laplacian"]
 
 
 def fairing_matrix(topology, lam: float) -> tuple[sp.csc_matrix, np.ndarray]:
@@ -67,9 +71,8 @@ def implicit_laplacian(V, F, *, topology, lam, iterations, rtol=1e-10):
     -------
     U : numpy.ndarray, shape (n, 3)
     info : dict
-        ``iterations`` (implicit steps); ``cg_iterations`` (total over steps and
-        coordinates); ``residual`` (largest relative residual of the last step);
-        ``converged``.
+        ``iterations`` (implicit steps); ``cg_iterations`` (total over the steps);
+        ``residual`` (largest true relative residual of the last step); ``converged``.
 
     Raises
     ------
@@ -79,32 +82,13 @@ def implicit_laplacian(V, F, *, topology, lam, iterations, rtol=1e-10):
     """
     M, d = fairing_matrix(topology, float(lam))
     diag = M.diagonal()
-    precond = spla.LinearOperator(M.shape, matvec=lambda x: x / diag, dtype=np.float64)
     n = M.shape[0]
     U = np.array(V, dtype=np.float64, copy=True)
     residual, total = 0.0, 0
     for it in range(int(iterations)):
         B = d[:, None] * U
-        out = np.empty_like(U)
-        residual = 0.0
-        for k in range(3):
-            count = [0]
-
-            def tick(_x, count=count):
-                count[0] += 1
-
-            x, info = spla.cg(
-                M, B[:, k], x0=U[:, k], rtol=rtol, atol=0.0, maxiter=10 * n,
-                M=precond, callback=tick,
-            )
-            if info != 0:
-                raise MeshError(f"implicit-laplacian: CG did not converge (info={info})")
-            total += count[0]
-            scale = np.linalg.norm(B[:, k])
-            if scale > 0:
-                residual = max(residual, float(np.linalg.norm(M @ x - B[:, k]) / scale))
-            out[:, k] = x
-        U = out
+        U, used, residual = block_pcg(M, B, U, diag, rtol=rtol, maxiter=10 * n + 10)
+        total += used
         yield Progress((it + 1) / iterations, f"implicit step {it + 1}/{iterations}", it + 1)
     return U, {
         "iterations": int(iterations),
@@ -114,12 +98,71 @@ def implicit_laplacian(V, F, *, topology, lam, iterations, rtol=1e-10):
     }
 
 
+def block_pcg(M, B, X0, diag, *, rtol=1e-10, maxiter=1000):
+    """Jacobi-preconditioned CG on the columns of ``B`` at once (SPD ``M``).
+
+    Parameters
+    ----------
+    M : scipy.sparse.csr_matrix, shape (n, n)
+        Symmetric positive definite.
+    B, X0 : numpy.ndarray, shape (n, k)
+        Right-hand sides and initial guesses.
+    diag : numpy.ndarray, shape (n,)
+        Diagonal of ``M`` (positive).
+    rtol : float
+        Column ``j`` stops (its iterate is frozen) once ``||B_j - M X_j|| <= rtol ||B_j||``
+        (the recursively updated residual, as in ``scipy.sparse.linalg.cg``).
+    maxiter : int
+
+    Returns
+    -------
+    X : numpy.ndarray, shape (n, k)
+    iterations : int
+        Iterations until the last column stopped.
+    residual : float
+        Largest true relative residual ``||B_j - M X_j|| / ||B_j||`` at the end.
+
+    Raises
+    ------
+    MeshError
+        If some column has not converged after ``maxiter`` iterations.
+    """
+    X = np.array(X0, dtype=np.float64, copy=True)
+    R = B - M @ X
+    Z = R / diag[:, None]
+    P = Z.copy()
+    rz = np.einsum("ij,ij->j", R, Z)
+    bnorm = np.sqrt(np.einsum("ij,ij->j", B, B))
+    tol = rtol * bnorm
+    k = 0
+    while True:
+        active = np.sqrt(np.einsum("ij,ij->j", R, R)) > tol
+        if not active.any():
+            break
+        if k >= maxiter:
+            raise MeshError(f"implicit-laplacian: CG did not converge in {maxiter} iterations")
+        Q = M @ P
+        pq = np.einsum("ij,ij->j", P, Q)
+        alpha = np.where(active, rz / np.where(pq > 0, pq, 1.0), 0.0)
+        X += alpha * P
+        R -= alpha * Q
+        Z = R / diag[:, None]
+        rz_new = np.einsum("ij,ij->j", R, Z)
+        beta = np.where(active, rz_new / np.where(rz > 0, rz, 1.0), 0.0)
+        P = Z + beta * P
+        rz = rz_new
+        k += 1
+    true = np.sqrt(np.einsum("ij,ij->j", B - M @ X, B - M @ X))
+    rel = np.divide(true, bnorm, out=np.zeros_like(true), where=bnorm > 0)
+    return X, k, float(rel.max()) if len(rel) else 0.0
+
+
 register(
     Method(
         name="implicit-laplacian",
         label="Implicit Laplacian fairing",
         summary="Backward Euler steps (I + lam L) u = v of the umbrella Laplacian, "
-        "solved by sparse CG.",
+        "solved by sparse preconditioned CG.",
         iterate=implicit_laplacian,
         params=(
             Param("lam", 3.0, 0.01, 1000.0, scale="log", help="time step of each implicit step"),

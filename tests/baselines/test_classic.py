@@ -339,3 +339,23 @@ def test_normal_matcher_step_formula():
     # neighbours are pulled up a little, everything else stays
     assert (step[touching & others, 2] > 0).all()
     np.testing.assert_array_equal(step[~touching], U[~touching])
+
+
+def test_block_pcg_stopping_rule_and_spsolve_agreement():
+    import scipy.sparse.linalg as spla
+
+    from baselines.implicit_laplacian import block_pcg, fairing_matrix
+    from denoise.mesh import MeshError
+
+    V, F = icosphere(3)
+    Vn = add_noise(V, F, 0.5, seed=16)
+    topo = Topology(F, len(V))
+    M, d = fairing_matrix(topo, 10.0)
+    B = d[:, None] * Vn
+    X, k, res = block_pcg(M, B, Vn, M.diagonal(), rtol=1e-10)
+    np.testing.assert_allclose(X, spla.spsolve(M.tocsc(), B), atol=1e-8)
+    assert res <= 1e-9 and 1 < k < 200
+    loose, k_loose, res_loose = block_pcg(M, B, Vn, M.diagonal(), rtol=1e-3)
+    assert k_loose < k and 1e-10 < res_loose <= 1.01e-3
+    with pytest.raises(MeshError, match="did not converge"):
+        block_pcg(M, B, Vn, M.diagonal(), rtol=1e-12, maxiter=2)

@@ -199,21 +199,25 @@ def patch_consistency(N: np.ndarray, ps: PatchStructure, eps: float = 1e-9) -> n
     numpy.ndarray, shape (m,)
     """
     m = len(N)
-    sq = np.einsum("ij,ij->i", N, N)
+    # single precision for the pairwise part: it only ranks patches, and halves the
+    # memory traffic of the largest gathers
+    N32 = N.astype(np.float32)
+    sq = rowdot(N32, N32)
     fa, fb = ps.face_pairs[:, 0], ps.face_pairs[:, 1]
-    d2 = np.empty(len(fa) + 1)
-    d2[:-1] = sq.take(fa) + sq.take(fb) - 2.0 * rowdot(N.take(fa, axis=0), N.take(fb, axis=0))
+    d2 = np.empty(len(fa) + 1, dtype=np.float32)
+    d2[:-1] = sq.take(fa) + sq.take(fb) - 2.0 * rowdot(N32.take(fa, axis=0), N32.take(fb, axis=0))
     d2[-1] = 0.0
     D2 = np.zeros(m)
     for faces, members, pair_ids in ps.blocks:
         if pair_ids is not None:
             D2[faces] = d2.take(pair_ids).max(axis=1) if pair_ids.shape[1] else 0.0
         else:
-            P = N.take(members, axis=0)
+            P = N32.take(members, axis=0)
             s = sq.take(members)
             G = s[:, :, None] + s[:, None, :] - 2.0 * np.matmul(P, P.transpose(0, 2, 1))
             D2[faces] = G.reshape(len(faces), -1).max(axis=1)
     D = np.sqrt(np.maximum(D2, 0.0))
+    D[D2 < 1e-12] = 0.0  # identical normals: exactly consistent
     if len(ps.pairs):
         diff = N.take(ps.pairs[:, 0], axis=0) - N.take(ps.pairs[:, 1], axis=0)
         tv = np.sqrt(rowdot(diff, diff))

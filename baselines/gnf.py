@@ -144,11 +144,12 @@ def iterate(
         C = centroids(U, F)
         s_abs = sigma_s * mean_edge_centroid_distance(C, ps.pairs, mean_edge_length(U, topology))
         G = guidance_normals(N, areas, topology)
-        dc = gather(C, rows) - gather(C, cols)
-        dg = gather(G, rows) - gather(G, cols)
-        w = areas.take(cols) * np.exp(
-            rowdot(dc, dc) * (-1.0 / (2.0 * s_abs**2)) - rowdot(dg, dg) * inv_r
-        )
+        # weights in single precision (they are smooth kernels; the sums stay double)
+        C32, G32 = C.astype(np.float32), G.astype(np.float32)
+        dc = gather(C32, rows) - gather(C32, cols)
+        dg = gather(G32, rows) - gather(G32, cols)
+        expo = rowdot(dc, dc) * np.float32(-1.0 / (2.0 * s_abs**2)) - rowdot(dg, dg) * np.float32(inv_r)
+        w = areas.take(cols) * np.exp(expo.astype(np.float64))
         filtered = unit_rows(nb.matrix(w) @ N)
         U = VertexUpdate(F, filtered, topology=topology).run(U, vertex_iterations)
         yield Progress((k + 1) / total, f"guided filtering {k + 1}/{total}", k + 1)

@@ -201,7 +201,7 @@ def test_patch_consistency_matches_brute_force():
         inside = [e for e in edges if e[0] in P and e[1] in P]
         tv = [np.linalg.norm(N[a] - N[b]) for a, b in inside]
         expect = D * max(tv) / (sum(tv) + 1e-9)
-        assert H[j] == pytest.approx(expect, rel=1e-9)
+        assert H[j] == pytest.approx(expect, rel=1e-5)  # pairwise part in float32
 
 
 def test_radius_neighbourhood_matches_breadth_first_search():

@@ -548,6 +548,8 @@ class MainWindow(QMainWindow):
     def export_screenshot(self, path, key: str | None = None, *, scale: int | None = None,
                           transparent: bool | None = None) -> Path:
         """Write the grid (or the view ``key``) as PNG."""
+        if self.grid.plotter is None:
+            raise MeshError("nothing to capture yet: no mesh is shown")
         scale = self.screenshot_scale() if scale is None else int(scale)
         transparent = self.transparent_action.isChecked() if transparent is None else transparent
         self.grid.render()

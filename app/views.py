@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pyvista as pv
-from PySide6.QtCore import Signal
-from PySide6.QtWidgets import QVBoxLayout, QWidget
+from PySide6.QtCore import Qt, Signal
+from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
 from vtkmodules.vtkRenderingCore import vtkTextActor
 
@@ -92,11 +92,19 @@ class ComparisonGrid(QWidget):
         self.wireframe = False
         self.parallel = False
         self._faces: np.ndarray | None = None
-        self._new_plotter((1, 1))
+        self._saved_camera = None
+        # The interactor (and its GL context) is made by the first set_views.
+        self._placeholder = QLabel("loading…", self)
+        self._placeholder.setAlignment(Qt.AlignmentFlag.AlignCenter)
+        self._layout.addWidget(self._placeholder)
 
     # ---------------------------------------------------------------- layout
     def _new_plotter(self, shape: tuple[int, int]) -> None:
         camera = None
+        if self._placeholder is not None:
+            self._layout.removeWidget(self._placeholder)
+            self._placeholder.deleteLater()
+            self._placeholder = None
         if self.plotter is not None:
             camera = self.plotter.renderers[0].camera.copy()
             self._layout.removeWidget(self.plotter)
@@ -217,14 +225,17 @@ class ComparisonGrid(QWidget):
         """Look along one of :data:`STANDARD_VIEWS` (``'+X'`` ... ``'-Z'``)."""
         vector, up = STANDARD_VIEWS[name]
         p = self.plotter
+        if p is None:
+            return
         p.subplot(0, 0)
         p.view_vector(vector, viewup=up, render=False)
         self._fit()
         self.render()
 
     def reset_camera(self) -> None:
-        self._fit()
-        self.render()
+        if self.plotter is not None:
+            self._fit()
+            self.render()
 
     def _fit(self) -> None:
         """Fit the mesh in view 0 (and so in all), a little tighter than VTK's bounding sphere."""
@@ -268,6 +279,8 @@ class ComparisonGrid(QWidget):
         numpy.ndarray, shape (h, w, 3 or 4), uint8
         """
         p = self.plotter
+        if p is None:
+            raise RuntimeError("nothing is shown yet")
         self.render()  # pyvista's screenshot reads the last frame
         img = p.screenshot(None, transparent_background=transparent, scale=int(scale),
                            return_img=True)

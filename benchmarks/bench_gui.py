@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -30,19 +32,26 @@ LAUNCH_TARGET_S = 3.0
 REDRAW_TARGET_MS = 150.0
 
 
-def bench_launch(n: int, mesh: str | None) -> list[float]:
-    """Seconds from process start to the first frame, ``n`` launches."""
-    out = []
+def bench_launch(n: int, mesh: str | None) -> tuple[list[float], list[float]]:
+    """Wall seconds from process start to the first frame, and the process's CPU seconds.
+
+    The CPU time (user + system of the whole launch, all threads, until it quits right
+    after the first frame) is less sensitive to other work on the machine.
+    """
+    wall, cpu = [], []
     cmd = [sys.executable, "-m", "app", "--quit-after-first-frame"] + ([mesh] if mesh else [])
     for _ in range(n):
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, text=True)
         for line in proc.stdout:
             if line.startswith("first-frame"):
-                out.append(time.perf_counter() - t0)
+                wall.append(time.perf_counter() - t0)
                 break
         proc.wait(60)
-    return out
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
+    return wall, cpu
 
 
 def bench_redraw(n: int, mesh: str | None) -> tuple[list[float], list[float], int]:
@@ -107,10 +116,12 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
 
-    launch = bench_launch(args.launches, args.mesh)
+    print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    launch, cpu = bench_launch(args.launches, args.mesh)
     med_launch = statistics.median(launch)
-    print(f"launch to first frame: median {med_launch:.2f} s over {len(launch)} "
-          f"(min {min(launch):.2f}, max {max(launch):.2f}); target <= {LAUNCH_TARGET_S} s")
+    print(f"launch to first frame: median {med_launch:.2f} s wall over {len(launch)} "
+          f"(min {min(launch):.2f}, max {max(launch):.2f}), median {statistics.median(cpu):.2f} s "
+          f"CPU; target <= {LAUNCH_TARGET_S} s")
 
     total, method, nv = bench_redraw(args.changes, args.mesh)
     med_total, med_method = statistics.median(total), statistics.median(method)
@@ -120,7 +131,7 @@ def main(argv=None) -> int:
           f"target <= {REDRAW_TARGET_MS:.0f} ms")
     if args.json:
         Path(args.json).write_text(json.dumps({
-            "launch_s": launch, "redraw_ms": total, "ours_ms": method, "vertices": nv,
+            "launch_s": launch, "launch_cpu_s": cpu, "redraw_ms": total, "ours_ms": method, "vertices": nv,
         }, indent=1))
     return 0
 

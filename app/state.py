@@ -364,19 +364,20 @@ class ViewerState:
         return res.angle if self.color_mode == "angle" else res.distance
 
     def auto_clim(self) -> tuple[float, float]:
-        """One range for all views: 0 to the largest 95th percentile of the method views.
+        """One range for all views: 0 to the median of the method views' 95th percentiles.
 
-        The noisy input is left out when a method has finished, so the range resolves
-        the differences between methods and the noisy view saturates.
+        The median keeps one method that barely denoises from stretching the range for
+        all; the noisy input is left out once a method has finished, so it saturates.
         """
         keys = [k for k in self.view_keys() if k not in ("clean", "noisy") and k in self.results]
         if not keys:
             keys = self.view_keys()
-        top = 0.0
+        tops = []
         for key in keys:
             s = self.scalars(key)
             if s is not None and len(s):
-                top = max(top, float(np.percentile(s, 95)))
+                tops.append(float(np.percentile(s, 95)))
+        top = float(np.median(tops)) if tops else 0.0
         if not top > 0:
             top = 1.0
         return 0.0, top

@@ -29,7 +29,7 @@ STANDARD_VIEWS = {
     "-Z": ((0, 0, -1), (0, 1, 0)),
 }
 TITLE_PT = 13
-FIT_ZOOM = 1.3
+FIT_ZOOM = 1.0  # VTK fits the bounding sphere; more would crop long bones
 # Array names on every view's PolyData.
 ANGLE, DISTANCE = "angle_deg", "distance"
 
@@ -238,7 +238,7 @@ class ComparisonGrid(QWidget):
             self.render()
 
     def _fit(self) -> None:
-        """Fit the mesh in view 0 (and so in all), a little tighter than VTK's bounding sphere."""
+        """Fit the mesh in view 0 (and so in all cameras, which are one)."""
         p = self.plotter
         p.subplot(0, 0)
         p.reset_camera(render=False)

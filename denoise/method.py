@@ -33,6 +33,7 @@ from __future__ import annotations
 import time
 from collections.abc import Generator
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -102,26 +103,44 @@ PAPER = {
 
 PRESETS: dict[str, dict] = {
     "paper": PAPER,
-    "default": dict(PAPER),
+    # chosen by benchmarks/tune_ours.py on the CT bones (docs/ours-default.md)
+    "default": {
+        **PAPER,
+        "outer_iterations": 6,
+        "rhs": "previous",
+        "alpha": 0.0,
+        "beta": 3.0,
+        "feedback_rounds": 2,
+    },
 }
 
 _DEFAULTS = {p.name: p.default for p in PARAMS}
 
 
-@dataclass(frozen=True)
+@dataclass
 class Operators:
-    """The matrices of one outer iteration (see :meth:`OursSolver.operators`)."""
+    """The matrices of one outer iteration (see :meth:`OursSolver.operators`).
 
+    ``W`` is built only when asked for: the solve needs ``A`` alone.
+    """
+
+    graph: KernelGraph
     h: float
     s: np.ndarray
     K: sp.csr_matrix
     x: np.ndarray
-    W: sp.csr_matrix
+    w_edges: np.ndarray
+    w_diag: np.ndarray
     alpha: float
     beta: float
     A: sp.csr_matrix
     b: np.ndarray
     balance_info: BalanceInfo
+
+    @cached_property
+    def W(self) -> sp.csr_matrix:
+        """``X K X`` (identity rows for vertices without weight)."""
+        return self.graph.matrix(self.graph.fill(self.w_edges, self.w_diag))
 
 
 class OursSolver:
@@ -177,7 +196,7 @@ class OursSolver:
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
         for k in range(n_outer):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             first = k % steps_per_round == 0
             if first and k > 0:
                 data = data + (v - u)  # residual feedback (extension)
@@ -205,6 +224,7 @@ class OursSolver:
                 "change": change,
                 "seconds": time.perf_counter() - t0,
             }
+            rec["cpu_seconds"] = time.process_time() - c0
             records.append(rec)
             yield Progress((k + 1) / n_outer,
                            f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
@@ -269,17 +289,16 @@ class OursSolver:
         alpha = p["alpha"] if p["alpha"] is not None else (1.0 / dmin if dmin > 0 else 0.0)
         beta = p["beta"] if p["beta"] is not None else (1.0 / dmax if dmax > 0 else 0.0)
         alpha, beta = float(alpha), float(beta)
-        Wdata = Kdata * x[g.rows]
-        Wdata *= x[g.indices]
-        if dead.any():
-            Wdata[g.diagonal[dead]] = 1.0
-        W = g.matrix(Wdata)
-        b = v + alpha * (v - W @ v)
+        # W = X K X on the cached pattern: per-edge values x_i s_ij x_j, one gather
+        w_edges = s * x[g.edges[:, 0]]
+        w_edges *= x[g.edges[:, 1]]
+        w_diag = kd * x * x
+        w_diag[dead] = 1.0
         c = alpha + beta
-        Adata = Wdata * (-c)
-        Adata[g.diagonal] += 1.0 + c
-        A = g.matrix(Adata)
-        return Operators(h, s, K, x, W, alpha, beta, A, b, binfo)
+        A = g.matrix(g.fill(w_edges * (-c), (1.0 + c) - c * w_diag))
+        # b = (I + alpha L) v, with L v = (A v - v) / c, so W itself is never formed
+        b = v + (alpha / c) * (A @ v - v) if c > 0 else v.copy()
+        return Operators(g, h, s, K, x, w_edges, w_diag, alpha, beta, A, b, binfo)
 
     def _params(self, params) -> dict:
         unknown = set(params) - set(_DEFAULTS)

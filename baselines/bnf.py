@@ -223,6 +223,12 @@ register(
             Param("fixed_boundary", True, kind="bool",
                   help="keep vertices of boundary edges in place during the vertex update"),
         ),
+        presets={
+            "default": {},
+            # measured on CT bones: sigma_s = 0.35 leaves 0.7-level noise in place (25 deg);
+            # 0.45 handles both levels (4-6 deg) but rounds CAD edges more (docs/baselines.md)
+            "high-noise": {"sigma_s": 0.45},
+        },
         reference="Zheng, Fu, Au, Tai. Bilateral normal filtering for mesh denoising. "
         "IEEE TVCG 17(10), 2011.",
     )

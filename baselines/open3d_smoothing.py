@@ -7,6 +7,14 @@ triangle adjacency; one Taubin iteration is a ``lambda_filter`` pass followed by
 pass.  ``open3d`` is imported inside the functions only, so importing this module (and
 the registry) does not load it.
 
+Defaults (measured on the ControlSample1 CT bones at 0.5 noise, ``docs/baselines.md``):
+``laplacian`` keeps Open3D's ``lambda_filter=0.5`` with 12 iterations (the error minimum;
+more iterations over-smooth).  ``taubin`` uses ``lambda_filter=0.9, mu=-0.93`` with 25
+iterations: with Open3D's inverse-distance weights, long runs (e.g. 100 iterations at
+0.7/-0.73, which reach the same error) collapse a few short edges into slivers (mean
+``Q`` in the 1e5 range), while this setting reaches about the same error with no face of
+``Q > 10``.
+
 The iterations are run in a few chunks, each a call of the same Open3D filter on the
 previous chunk's output, so that the GUI gets progress and can stop between chunks; the
 result equals one call with all iterations (tested).
@@ -162,9 +170,9 @@ register(
         summary="Open3D filter_smooth_taubin: alternating shrink (lambda) and inflate (mu) passes.",
         iterate=taubin,
         params=(
-            Param("number_of_iterations", 100, 1, 1000, kind="int", scale="log", help=_ITER_HELP),
-            Param("lambda_filter", 0.7, 0.01, 1.0, help="shrinking step of each iteration"),
-            Param("mu", -0.73, -1.0, -0.01, help="inflating step (negative, |mu| > lambda)"),
+            Param("number_of_iterations", 25, 1, 1000, kind="int", scale="log", help=_ITER_HELP),
+            Param("lambda_filter", 0.9, 0.01, 1.0, help="shrinking step of each iteration"),
+            Param("mu", -0.93, -1.0, -0.01, help="inflating step (negative, |mu| > lambda)"),
         ),
         reference="open3d.geometry.TriangleMesh.filter_smooth_taubin; Taubin 1995",
     )

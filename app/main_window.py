@@ -447,6 +447,7 @@ class MainWindow(QMainWindow):
         self.grid.render()
         self.slot_finished.emit(key)
         if st.finished():
+            self._update_progress()
             self.status_label.setText("all methods finished")
             self.all_finished.emit()
             self._script_exports()

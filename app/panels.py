@@ -244,7 +244,8 @@ class MethodPanel(QGroupBox):
         super().__init__(parent)
         self.slot = slot
         spec = slot.spec
-        self.setTitle(spec.label if slot.method != "none" else "Noisy input")
+        title = spec.label if slot.method != "none" else "Noisy input"
+        self.setTitle(title.replace("&", "&&"))  # a single & would mark a mnemonic
         self.setToolTip(spec.summary)
         self.setCheckable(True)
         self.setChecked(slot.enabled)

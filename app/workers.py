@@ -9,6 +9,7 @@ Workers never touch VTK: results travel to the GUI thread as signal arguments.
 from __future__ import annotations
 
 import contextlib
+import inspect
 import traceback
 from collections.abc import Callable, Generator
 
@@ -65,6 +66,23 @@ def _message(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}\n\n{tb}"
 
 
+class _ClosingGeneratorWorker(GeneratorWorker):
+    """A generator worker that closes its generator on its own thread when it stops.
+
+    superqt's worker only stops iterating on ``quit()``; closing here runs the method's
+    ``finally`` blocks at once, off the GUI thread, instead of whenever the
+    generator is garbage-collected.
+    """
+
+    def work(self):
+        try:
+            return super().work()
+        finally:
+            gen = getattr(self, "_gen", None)  # superqt keeps the generator here
+            if gen is not None:
+                gen.close()
+
+
 class JobRunner(QObject):
     """Starts keyed jobs on its own thread pool and reports on the GUI thread.
 
@@ -98,7 +116,9 @@ class JobRunner(QObject):
         """
         self.cancel(key)
         self._token += 1
-        worker = create_worker(func, *args, _start_thread=False, _ignore_errors=True)
+        worker = create_worker(func, *args, _start_thread=False, _ignore_errors=True,
+                               _worker_class=_ClosingGeneratorWorker
+                               if inspect.isgeneratorfunction(func) else None)
         worker.setAutoDelete(False)  # Python owns it (``_workers``), so tryTake stays safe
         relay = _Relay(self, key, self._token, worker)
         self._live[key] = (self._token, worker, relay)

@@ -10,8 +10,10 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import threading
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -88,6 +90,7 @@ def bad_path(tmp_path) -> Path:
 
 # ----------------------------------------------------------------- a slow method
 SLOW = "gui-test-slow"
+SLOW_CLOSED: list[bool] = []  # one entry per finished or closed run: on the GUI thread?
 
 
 def _slow_iterate(V, F, *, topology, steps, pause):
@@ -97,16 +100,24 @@ def _slow_iterate(V, F, *, topology, steps, pause):
     A = topology.adjacency.astype(bool).astype(float)
     deg = np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1.0)
     U = V.copy()
-    for i in range(steps):
-        time.sleep(pause)
-        U = U + 0.3 * ((A @ U) / deg[:, None] - U)
-        yield Progress((i + 1) / steps, f"step {i + 1}", iteration=i + 1)
+    try:
+        for i in range(steps):
+            time.sleep(pause)
+            U = U + 0.3 * ((A @ U) / deg[:, None] - U)
+            yield Progress((i + 1) / steps, f"step {i + 1}", iteration=i + 1)
+    finally:
+        # Where the generator was closed or finished (thread name).
+        SLOW_CLOSED.append(threading.current_thread() is threading.main_thread())
     return U, {"iterations": steps}
 
 
 @pytest.fixture
 def slow_method():
-    """Register a slow test method for one test, then remove it again."""
+    """Register a slow test method for one test, then remove it again.
+
+    Yields a namespace: ``method`` and ``closed`` (one bool per finished or closed
+    run: whether that happened on the main thread).
+    """
     from denoise import registry
     from denoise.registry import Method, Param
 
@@ -118,5 +129,6 @@ def slow_method():
     )
     registry.all_methods()  # load the real providers first
     registry.register(m)
-    yield m
+    SLOW_CLOSED.clear()
+    yield SimpleNamespace(method=m, closed=SLOW_CLOSED)
     registry._REGISTRY.pop(SLOW, None)  # the registry has no public unregister

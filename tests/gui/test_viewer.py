@@ -268,6 +268,8 @@ def test_cancel_stops_the_run(qtbot, tmp_path, sphere_path, slow_method):
     assert key not in win.state.results
     assert "cancelled" in win.grid.titles[key].GetInput()
     assert not win.cancel_button.isEnabled()
+    # the method's generator was closed on its worker thread, not left to the GC
+    assert slow_method.closed and slow_method.closed[-1] is False
 
 
 def test_close_mid_run_exits_cleanly(qtbot, tmp_path, sphere_path, slow_method):
@@ -334,3 +336,41 @@ def test_script_mode_bad_file_exits_with_status_2(tmp_path, bad_path):
     assert proc.returncode == 2
     assert "error:" in proc.stderr and "broken.ply" in proc.stderr
     assert not (tmp_path / "m.csv").exists()
+
+
+def test_export_meshes_writes_every_result(qtbot, tmp_path, sphere_path):
+    from denoise.io import read_mesh
+
+    win = make_window(qtbot, tmp_path, sphere_path, methods=fast_methods())
+    out = tmp_path / "meshes"
+    out.mkdir()
+    files = win.export_meshes(out, ".obj")
+    results = [win.state.results[s.key] for s in win.state.enabled_slots()]
+    assert len(files) == len(results)
+    for path, res in zip(files, results, strict=True):
+        assert path.name == f"sphere_{res.result.method}_{res.result.preset}.obj"
+        U, F = read_mesh(path)
+        assert np.array_equal(F, win.state.mesh.F)
+        assert np.allclose(U, res.result.U, rtol=1e-6, atol=1e-9)
+
+
+def test_camera_shortcuts(qtbot, tmp_path, sphere_path):
+    win = make_window(qtbot, tmp_path, sphere_path, methods="none")
+    win.activateWindow()
+    cams = {id(r.camera) for r in win.grid.plotter.renderers}
+    assert len(cams) == 1  # one shared camera
+    cam = win.grid.plotter.renderers[0].camera
+    win.grid.standard_view("+Z")
+    direction = np.subtract(cam.position, cam.focal_point)
+    assert direction[2] > 0 and np.allclose(direction[:2], 0, atol=1e-6 * abs(direction[2]))
+    win.grid.standard_view("-X")
+    direction = np.subtract(cam.position, cam.focal_point)
+    assert direction[0] < 0 and np.allclose(direction[1:], 0, atol=1e-6 * abs(direction[0]))
+    win.parallel_action.trigger()
+    assert cam.parallel_projection
+    win.wire_action.trigger()
+    assert all(a.prop.style.lower() == "wireframe" for a in win.grid.actors.values())
+    win.wire_action.trigger()
+    assert all(a.prop.style.lower() == "surface" for a in win.grid.actors.values())
+    shortcuts = {a.shortcut().toString() for a in win.actions()}
+    assert {"X", "Shift+X", "Y", "Shift+Y", "Z", "Shift+Z", "R", "W", "P", "Esc"} <= shortcuts

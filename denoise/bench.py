@@ -563,9 +563,11 @@ def _table2(records: Sequence[Record]) -> list[dict]:
         for (method, preset), rs in methods.items():
             its = [int(r["iterations"]) for r in rs]
             spi = [r["seconds"] / r["iterations"] for r in rs if int(r["iterations"]) > 0]
+            secs = [r["seconds"] for r in rs]
             rows.append({"method": method, "preset": preset, "sec_iter": _stats(spi),
-                         "iterations": (min(its), max(its)), "seconds": _stats(r["seconds"] for r in rs),
-                         "n": len(rs)})
+                         "sec_iter_median": float(np.median(spi)) if spi else math.nan,
+                         "iterations": (min(its), max(its)), "seconds": _stats(secs),
+                         "seconds_median": float(np.median(secs)), "n": len(rs)})
         out.append({"model": model, "vertices": nv, "faces": nf, "rows": rows})
     return out
 
@@ -618,19 +620,23 @@ def summary_markdown(result: BenchResult) -> str:
         lines.append("")
     lines += ["## Table 2 — run time", ""]
     lines.append("Seconds of the method alone per iteration (its own notion: outer iterations "
-                 "for `ours`, passes or rounds for the baselines), mean ± sd over all runs of the "
-                 "model; wall times measured while other runs shared the CPU.")
+                 "for `ours`, passes or rounds for the baselines): median and mean ± sd over all "
+                 "runs of the model (levels x seeds). Wall times, measured while other runs "
+                 "shared the CPU: use `--jobs 1` on an idle machine for timing.")
     lines.append("")
     for t in _table2(result.records):
         lines.append(f"**{t['model']} ({t['vertices']:,} V / {t['faces']:,} F)**")
         lines.append("")
-        lines.append("| method | preset | s / iteration | iterations | s / run | runs |")
-        lines.append("|---|---|---:|---:|---:|---:|")
+        lines.append("| method | preset | s / iteration (median) | s / iteration (mean ± sd) | "
+                     "iterations | s / run (median) | runs |")
+        lines.append("|---|---|---:|---:|---:|---:|---:|")
         for r in t["rows"]:
             lo, hi = r["iterations"]
             its = f"{lo}" if lo == hi else f"{lo}–{hi}"
-            lines.append(f"| {r['method']} | {r['preset']} | {_pm_text(r['sec_iter'], _FMT['sec_iter'], '±')}"
-                         f" | {its} | {_pm_text(r['seconds'], _FMT['seconds'], '±')} | {r['n']} |")
+            med = "–" if math.isnan(r["sec_iter_median"]) else _FMT["sec_iter"].format(r["sec_iter_median"])
+            lines.append(f"| {r['method']} | {r['preset']} | {med} | "
+                         f"{_pm_text(r['sec_iter'], _FMT['sec_iter'], '±')} | {its} | "
+                         f"{_FMT['seconds'].format(r['seconds_median'])} | {r['n']} |")
         lines.append("")
     if result.tuned:
         cfg = result.config
@@ -695,18 +701,20 @@ def summary_latex(result: BenchResult) -> str:
         out.append(r"\end{table}")
         out.append("")
     out.append(r"\begin{table}[ht]\centering")
-    out.append(r"\caption{Seconds per iteration and iteration counts (mean $\pm$ sd over runs).}")
-    out.append(r"\begin{tabular}{lrrllrr}")
+    out.append(r"\caption{Seconds per iteration (median; mean $\pm$ sd over runs) and iteration counts.}")
+    out.append(r"\begin{tabular}{lrrllrrr}")
     out.append(r"\toprule")
-    out.append(r"Model & $|V|$ & $|F|$ & Method & Preset & s/iteration & iterations \\")
+    out.append(r"Model & $|V|$ & $|F|$ & Method & Preset & s/it. (median) & s/it. (mean $\pm$ sd) & "
+               r"iterations \\")
     out.append(r"\midrule")
     for t in _table2(result.records):
         for r in t["rows"]:
             lo, hi = r["iterations"]
             its = f"{lo}" if lo == hi else f"{lo}--{hi}"
             spi = _pm_text(r["sec_iter"], _FMT["sec_iter"], r"$\pm$")
+            med = "--" if math.isnan(r["sec_iter_median"]) else _FMT["sec_iter"].format(r["sec_iter_median"])
             out.append(f"{_tex(t['model'])} & {t['vertices']} & {t['faces']} & {_tex(r['method'])} & "
-                       f"{_tex(r['preset'])} & {spi} & {its} " + r"\\")
+                       f"{_tex(r['preset'])} & {med} & {spi} & {its} " + r"\\")
     out.append(r"\bottomrule")
     out.append(r"\end{tabular}")
     out.append(r"\end{table}")

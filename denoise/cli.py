@@ -370,7 +370,7 @@ def _cmd_run(args) -> int:
         s.results = [row]
         save_session(args.save_session, s, protect=protect)
     if not args.quiet:
-        _print_row(row)
+        _print_row(row, truth=case.has_truth)
         if not case.has_truth:
             from .bench import input_displacement
 
@@ -395,11 +395,13 @@ def _check_writable_target(path: str, inputs, suffixes: Sequence[str] | None = N
         raise UsageError(f"{dest}: unsupported output format {dest.suffix!r}")
 
 
-def _print_row(row: dict) -> None:
+def _print_row(row: dict, *, truth: bool = True) -> None:
     keys = ("method", "preset", "Eo_deg", "Ef", "Q", "mean_dist", "hausdorff", "volume_change",
             "flipped", "seconds", "iterations")
     for k in keys:
         v = row[k]
+        if k == "flipped" and not truth:
+            v = "n/a"  # flipped relative to the clean mesh: there is none
         if isinstance(v, float):
             v = "n/a" if v != v else f"{v:.6g}"
         print(f"{k:>14}: {v}")

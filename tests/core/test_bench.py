@@ -138,7 +138,7 @@ def test_summary_marks_the_best_mean_and_not_the_input():
     tex = summary_latex(res)
     assert r"\textbf{11.00 $\pm$ 1.41}" in tex and r"\begin{tabular}" in tex
     # Table 2: seconds per iteration 0.1 / 5
-    assert "| a | default | 0.02 ± 0 | 5 |" in md
+    assert "| a | default | 0.02 | 0.02 ± 0 | 5 | 0.1 | 2 |" in md
 
 
 def test_cli_bench_writes_csv_and_summaries(tmp_path, meshes):

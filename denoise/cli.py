@@ -247,8 +247,8 @@ def _cmd_figures(args) -> int:
         raise UsageError("--eigenvectors are numbered from 1")
     specs = None
     if args.methods is not None:
-        specs = [s for s in parse_methods(args.methods)
-                 if not (args.methods.strip() == "all" and s.name == "none")]
+        every = "all" in [t.strip() for t in args.methods.split(",")]
+        specs = [s for s in parse_methods(args.methods) if not (every and s.name == "none")]
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise UsageError(f"{out}: exists and is not a folder")

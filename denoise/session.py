@@ -133,7 +133,10 @@ class MethodSpec:
 
 
 def parse_methods(text: str | Sequence[str] | None) -> list[MethodSpec]:
-    """Parse ``--methods``: ``all`` or a comma list of ``name`` / ``name:preset``.
+    """Parse ``--methods``: a comma list of ``name``, ``name:preset`` and ``all``.
+
+    ``all`` stands for every registered method at its ``default`` preset, so
+    ``all,ours:paper`` adds the paper preset of ``ours`` to them.
 
     Examples
     --------
@@ -146,10 +149,11 @@ def parse_methods(text: str | Sequence[str] | None) -> list[MethodSpec]:
     items = [t.strip() for t in items if t.strip()]
     if not items:
         raise MeshError("--methods is empty")
-    if items == ["all"]:
-        return [MethodSpec(n) for n in method_names()]
     out: list[MethodSpec] = []
     for item in items:
+        if item == "all":  # every registered method at its default preset
+            out += [MethodSpec(n) for n in method_names() if not any(s.key == n for s in out)]
+            continue
         name, _, preset = item.partition(":")
         spec = MethodSpec(name.strip(), preset.strip() or "default")
         spec.resolve()

@@ -163,6 +163,10 @@ def test_scan_session_has_no_noise(tmp_path, sphere_file):
 def test_parse_methods():
     assert [s.key for s in parse_methods("none, ours:paper")] == ["none", "ours:paper"]
     assert parse_methods("all")[0].name == "none"
+    every = parse_methods("all,ours:paper")
+    assert every[-1].key == "ours:paper" and len(every) == len(parse_methods("all")) + 1
+    with pytest.raises(MeshError, match="listed twice"):
+        parse_methods("all,ours")
     with pytest.raises(MeshError, match="listed twice"):
         parse_methods("ours,ours")
     with pytest.raises(MeshError, match="no preset"):

@@ -14,6 +14,9 @@ reports, as medians over the repeats,
 * ``mean``: the mean over the 5 outer iterations (later ones warm-start the
   balancing from the previous scaling and CG from ``u^(k)``),
 
+as wall-clock and, in brackets, process CPU time (``time.process_time``; less
+disturbed by other processes on a shared machine),
+
 in milliseconds and microseconds per vertex, plus the precomputation time, the
 tracemalloc peak of one run (numpy buffers included) and the child's peak resident
 set size (``ru_maxrss``: interpreter, mesh, topology and run together).
@@ -54,7 +57,7 @@ def child(path: str, repeats: int, level: float) -> dict:
     solver = OursSolver(topology=topo)
     _ = topo.valence
     precompute = time.perf_counter() - t0
-    first, mean, total = [], [], []
+    first, mean, total, first_cpu, mean_cpu = [], [], [], [], []
     records = None
     for _ in range(repeats):
         t = time.perf_counter()
@@ -63,6 +66,8 @@ def child(path: str, repeats: int, level: float) -> dict:
         recs = info["records"]
         first.append(recs[0]["seconds"])
         mean.append(statistics.fmean(r["seconds"] for r in recs))
+        first_cpu.append(recs[0]["cpu_seconds"])
+        mean_cpu.append(statistics.fmean(r["cpu_seconds"] for r in recs))
         records = recs
     tracemalloc.start()
     solver.run(N, **PAPER)
@@ -80,6 +85,8 @@ def child(path: str, repeats: int, level: float) -> dict:
         "mean_ms": 1e3 * statistics.median(mean),
         "run_ms": 1e3 * statistics.median(total),
         "first_us_per_vertex": 1e6 * statistics.median(first) / n,
+        "first_cpu_us_per_vertex": 1e6 * statistics.median(first_cpu) / n,
+        "mean_cpu_us_per_vertex": 1e6 * statistics.median(mean_cpu) / n,
         "mean_us_per_vertex": 1e6 * statistics.median(mean) / n,
         "traced_peak_mb": traced_peak / 2**20,
         "maxrss_mb": maxrss_kb / 1024,
@@ -113,14 +120,15 @@ def main(argv=None) -> int:
             check=True, capture_output=True, text=True,
         )
         rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print("| mesh | V | precompute s | 1st outer ms | 1st µs/V | mean outer ms | mean µs/V "
-          "| 5 iters ms | tracemalloc peak MB | max RSS MB |")
+    print("| mesh | V | precompute s | 1st outer ms | 1st µs/V (cpu) | mean outer ms "
+          "| mean µs/V (cpu) | 5 iters ms | tracemalloc peak MB | max RSS MB |")
     print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['mesh']} | {r['vertices']} | {r['precompute_s']:.2f} | {r['first_ms']:.1f} "
-              f"| {r['first_us_per_vertex']:.2f} | {r['mean_ms']:.1f} "
-              f"| {r['mean_us_per_vertex']:.2f} | {r['run_ms']:.0f} | {r['traced_peak_mb']:.0f} "
-              f"| {r['maxrss_mb']:.0f} |")
+              f"| {r['first_us_per_vertex']:.2f} ({r['first_cpu_us_per_vertex']:.2f}) "
+              f"| {r['mean_ms']:.1f} | {r['mean_us_per_vertex']:.2f} "
+              f"({r['mean_cpu_us_per_vertex']:.2f}) | {r['run_ms']:.0f} "
+              f"| {r['traced_peak_mb']:.0f} | {r['maxrss_mb']:.0f} |")
     for r in rows:
         its = ", ".join(f"KR {i['sinkhorn_iterations']}/{i['sinkhorn_matvecs']}mv CG "
                         f"{i['cg_iterations']}" for i in r["iterations"])

@@ -50,6 +50,12 @@ class BalanceInfo:
     zero_rows: int = 0
 
 
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    # einsum, not BLAS ddot: a threaded BLAS call per inner iteration costs more than
+    # the product itself on a busy 2-core machine (measured: 4x on the first iteration)
+    return float(np.einsum("i,i->", a, b))
+
+
 def _setup(K, x0):
     n = K.shape[0]
     if K.shape != (n, n):
@@ -126,7 +132,7 @@ def knight_ruiz(
     v, rk, res = _resid(x, Kx, live)
     g, etamax = 0.9, 0.1
     eta = etamax
-    rout = float(rk @ rk)
+    rout = _dot(rk, rk)
     rold = rout
     it = 0
     vsafe = np.where(live, v, 1.0)
@@ -144,12 +150,12 @@ def knight_ruiz(
             if k == 1:
                 Z = rk / vsafe
                 p = Z.copy()
-                rho = float(rk @ Z)
+                rho = _dot(rk, Z)
             else:
                 p = Z + (rho / rho_old) * p
             w = x * np.asarray(K @ (x * p)).reshape(-1) + v * p
             matvecs += 1
-            pw = float(p @ w)
+            pw = _dot(p, w)
             if not pw > 0:
                 break
             a = rho / pw
@@ -167,7 +173,7 @@ def knight_ruiz(
             rk = rk - a * w
             rho_old = rho
             Z = rk / vsafe
-            rho = float(rk @ Z)
+            rho = _dot(rk, Z)
             if k >= 10 * n + 10:  # cannot happen in exact arithmetic
                 break
         x = x * y
@@ -175,7 +181,7 @@ def knight_ruiz(
         matvecs += 1
         v, rk, res = _resid(x, Kx, live)
         vsafe = np.where(live & (v > 0), v, 1.0)
-        rout = float(rk @ rk)
+        rout = _dot(rk, rk)
         rat = rout / rold if rold > 0 else 0.0
         rold = rout
         eta_o = eta

@@ -1,12 +1,13 @@
 """GUI test setup: a real X display (Xvfb when none is set), small meshes, a slow method.
 
 ``QtInteractor`` needs an OpenGL context, which Qt's ``offscreen`` platform cannot
-give, so these tests run on X11: on ``$DISPLAY`` when it is set, else on an Xvfb
-server started here for the session.
+give, so these tests run on X11: on ``$DISPLAY`` when it is set (pytest-xvfb, when
+installed, sets one), else on an Xvfb server started here for the session.
 """
 
 from __future__ import annotations
 
+import atexit
 import os
 import shutil
 import subprocess
@@ -48,6 +49,15 @@ def _start_xvfb() -> None:
     while time.monotonic() < deadline and not Path(f"/tmp/.X11-unix/X{n}").exists():
         time.sleep(0.05)
     os.environ["DISPLAY"] = f":{n}"
+    atexit.register(_stop_xvfb)
+
+
+def _stop_xvfb() -> None:
+    global _XVFB
+    if _XVFB is not None:
+        _XVFB.terminate()
+        _XVFB.wait(5)
+        _XVFB = None
 
 
 _start_xvfb()
@@ -56,9 +66,7 @@ if os.environ.get("DISPLAY"):
 
 
 def pytest_unconfigure(config):
-    if _XVFB is not None:
-        _XVFB.terminate()
-        _XVFB.wait(5)
+    _stop_xvfb()
 
 
 def pytest_collection_modifyitems(config, items):

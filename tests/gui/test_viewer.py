@@ -38,7 +38,7 @@ def fast_methods() -> str:
 def make_window(qtbot, tmp_path, mesh, *, methods=None, noise=None, color="angle", wait=True):
     settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
     opts = ViewerOptions(mesh=mesh, noise=noise or NoiseSettings(0.5, "normal", 3),
-                         methods=methods, color=color, size=(1400, 900))
+                         methods=methods, color=color, size=(1000, 640))
     win = MainWindow(opts, settings=settings)
     qtbot.addWidget(win)
     if wait:
@@ -306,7 +306,7 @@ def test_script_mode_matches_cli(tmp_path, sphere_path):
     proc = subprocess.run(
         [sys.executable, "-m", "app", str(sphere_path), "--noise", "0.7", "--noise-model",
          "gaussian", "--seed", "5", "--methods", method, "--screenshot", str(shot),
-         "--metrics-csv", str(table), "--exit-after-export", "--size", "900x600"],
+         "--metrics-csv", str(table), "--exit-after-export", "--size", "800x560"],
         cwd=ROOT, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, proc.stderr

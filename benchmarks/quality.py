@@ -19,6 +19,7 @@ Usage::
     python benchmarks/quality.py --methods none,laplacian,bnf --levels 0.5 --seeds 3
     python benchmarks/quality.py --meshes ../shared/data/cad/fandisk.obj --levels 0.3
     python benchmarks/quality.py --set bnf.sigma_s=0.5 --per-mesh
+    python benchmarks/quality.py --methods bnf --levels 0.5 --repeat 5   # timing focus
 
 ``--seeds N`` means seeds ``0 .. N-1``; ``--seeds 4,7`` lists them.  The Markdown table
 goes to stdout, progress to stderr, every run to the CSV (``--csv``; the project's CSV
@@ -106,8 +107,12 @@ def warm_up(methods, sets) -> None:
         get_method(name).run(Vn, F, **sets.get(name, {}))
 
 
-def run(meshes, levels, seeds, methods, sets, noise_model, log=sys.stderr):
-    """Every run's CSV row (a dict), with ``seconds_warm`` and ``cpu_seconds`` added."""
+def run(meshes, levels, seeds, methods, sets, noise_model, repeat=1, log=sys.stderr):
+    """Every run's CSV row (a dict), with ``seconds_warm`` and ``cpu_seconds`` added.
+
+    With ``repeat > 1`` each (mesh, level, seed, method) is timed ``repeat`` times and the
+    three timings are the medians over the repetitions.
+    """
     rows = []
     total = len(meshes) * len(levels) * len(seeds) * len(methods)
     k = 0
@@ -120,19 +125,24 @@ def run(meshes, levels, seeds, methods, sets, noise_model, log=sys.stderr):
                 for name in methods:
                     m = get_method(name)
                     over = sets.get(name, {})
-                    topo = Topology(case.F, len(case.noisy))
-                    c0 = time.process_time()
-                    cold = m.run(case.noisy, case.F, topology=topo, **over)
-                    cpu = time.process_time() - c0
-                    warm = m.run(case.noisy, case.F, topology=topo, **over)
-                    row = row_for(case, cold)
-                    row["seconds_warm"] = warm.seconds
-                    row["cpu_seconds"] = cpu
+                    colds, warms, cpus = [], [], []
+                    for _ in range(repeat):
+                        topo = Topology(case.F, len(case.noisy))
+                        c0 = time.process_time()
+                        cold = m.run(case.noisy, case.F, topology=topo, **over)
+                        cpus.append(time.process_time() - c0)
+                        warm = m.run(case.noisy, case.F, topology=topo, **over)
+                        colds.append(cold)
+                        warms.append(warm.seconds)
+                    row = row_for(case, colds[0])  # the methods are deterministic
+                    row["seconds"] = statistics.median(r.seconds for r in colds)
+                    row["seconds_warm"] = statistics.median(warms)
+                    row["cpu_seconds"] = statistics.median(cpus)
                     rows.append(row)
                     k += 1
                     print(f"[{k}/{total}] {path.stem} {level} s{seed} {name}: "
-                          f"Eo {row['Eo_deg']:.2f} deg, {cold.seconds:.3f} s "
-                          f"(warm {warm.seconds:.3f} s)", file=log, flush=True)
+                          f"Eo {row['Eo_deg']:.2f} deg, {row['seconds']:.3f} s "
+                          f"(warm {row['seconds_warm']:.3f} s)", file=log, flush=True)
     return rows
 
 
@@ -198,6 +208,8 @@ def main(argv=None) -> int:
                     help="override a parameter of one method (repeatable)")
     ap.add_argument("--csv", type=Path, default=DEFAULT_CSV)
     ap.add_argument("--per-mesh", action="store_true", help="also print a per-mesh table")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="time every run this many times and keep the medians (noisy machines)")
     args = ap.parse_args(argv)
     try:
         methods = method_names() if args.methods == "all" else [
@@ -216,10 +228,11 @@ def main(argv=None) -> int:
         return 2
     t0 = time.perf_counter()
     warm_up(methods, sets)
-    rows = run(meshes, levels, seeds, methods, sets, args.noise_model)
+    rows = run(meshes, levels, seeds, methods, sets, args.noise_model, max(1, args.repeat))
     write_rows(args.csv, rows)
     print(f"# {len(meshes)} meshes x levels {levels} x seeds {seeds} "
-          f"({args.noise_model} noise); mean metrics, median seconds; "
+          f"({args.noise_model} noise); mean metrics, median seconds "
+          f"(each run timed {max(1, args.repeat)}x); "
           f"{len(rows)} runs in {time.perf_counter() - t0:.0f} s; CSV: {args.csv}")
     if sets:
         print(f"# overrides: {sets}")

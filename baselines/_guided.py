@@ -452,40 +452,58 @@ __all__ += [
 ]
 
 
-def cg_solve(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, *, rtol: float = 1e-8):
-    """Solve the SPD system ``A X = B`` column by column by Jacobi-preconditioned CG.
+def cg_solve(A: sp.csr_matrix, B: np.ndarray, X0: np.ndarray, *, rtol: float = 1e-8,
+             maxiter: int = 5000):
+    """Solve the SPD system ``A X = B`` for all columns at once by Jacobi-preconditioned CG.
+
+    The columns are independent conjugate-gradient runs advanced together; each stops
+    when its residual ``||b - A x|| <= rtol ||b||``.  Written with element-wise numpy
+    operations and sparse products only (no BLAS level-1 calls, whose thread pools
+    behave badly on a shared machine).
 
     Parameters
     ----------
     A : scipy.sparse.csr_matrix, shape (n, n)
-        Symmetric positive definite, positive diagonal.
+        Symmetric positive definite.
     B, X0 : numpy.ndarray, shape (n, k)
         Right-hand sides and initial guesses.
     rtol : float
-        Relative residual at which each column stops.
+    maxiter : int
 
     Returns
     -------
     X : numpy.ndarray, shape (n, k)
     iterations : int
-        Largest number of CG iterations over the columns.
+        Iterations of the slowest column.
     """
-    from scipy.sparse.linalg import LinearOperator, cg
+    def colsum(P, Q):
+        return np.einsum("ij,ij->j", P, Q)
 
     d = A.diagonal()
-    inv = np.divide(1.0, d, out=np.ones_like(d), where=d > 0)
-    M = LinearOperator(A.shape, matvec=lambda x: inv * x)
-    X = np.empty_like(B, dtype=np.float64)
-    worst = 0
-    for k in range(B.shape[1]):
-        count = [0]
-
-        def tick(_x, count=count):
-            count[0] += 1
-
-        X[:, k], _ = cg(A, B[:, k], x0=X0[:, k], rtol=rtol, atol=0.0, M=M, maxiter=5000, callback=tick)
-        worst = max(worst, count[0])
-    return X, worst
+    inv = np.divide(1.0, d, out=np.ones_like(d), where=d > 0)[:, None]
+    X = np.array(X0, dtype=np.float64, copy=True)
+    R = B - A @ X
+    Z = inv * R
+    P = Z.copy()
+    rz = colsum(R, Z)
+    target = rtol * np.sqrt(colsum(B, B))
+    it = 0
+    while it < maxiter:
+        active = np.sqrt(colsum(R, R)) > target
+        if not active.any():
+            break
+        AP = A @ P
+        pap = colsum(P, AP)
+        alpha = np.divide(rz, pap, out=np.zeros_like(rz), where=active & (pap > 0))
+        X += alpha * P
+        R -= alpha * AP
+        Z = inv * R
+        rz_new = colsum(R, Z)
+        beta = np.divide(rz_new, rz, out=np.zeros_like(rz), where=rz > 0)
+        P = Z + beta * P
+        rz = rz_new
+        it += 1
+    return X, it
 
 
 __all__ += ["cg_solve"]

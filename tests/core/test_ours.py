@@ -369,3 +369,33 @@ def test_registry_run_generator_and_shared_precompute():
     for key in ("h", "alpha", "beta", "sinkhorn_iterations", "sinkhorn_residual",
                 "cg_iterations", "cg_residual", "seconds"):
         assert key in rec
+
+
+# ------------------------------------------------------------- quality checks
+def test_default_denoises_and_feedback_limits_shrinkage():
+    V, F = icosphere(3)
+    N = add_noise(V, F, 0.5, seed=4)
+    from denoise import compute_metrics
+
+    e_noisy = compute_metrics(V, N, F).Eo_deg
+    U, _ = denoise(N, F, preset="default")
+    U0, _ = denoise(N, F, preset="default", feedback_rounds=0)
+    assert compute_metrics(V, U, F).Eo_deg < 0.3 * e_noisy
+    radius = lambda X: np.linalg.norm(X, axis=1).mean()  # noqa: E731
+    assert abs(radius(U) - 1) < abs(radius(U0) - 1)  # the residual feedback undoes shrinkage
+
+
+@pytest.mark.data
+def test_real_bone_paper_barely_denoises_default_does():
+    from conftest import shared_mesh
+
+    from denoise import compute_metrics
+    from denoise.io import read_mesh
+
+    V, F = read_mesh(shared_mesh("bones/ControlSample1_R_Scaphoid.ply"))
+    N = add_noise(V, F, 0.5, model="normal", seed=0)
+    topo = Topology(F, len(V))
+    e = {name: compute_metrics(V, denoise(N, F, preset=name, topology=topo)[0], F,
+                               topology=topo).Eo_deg for name in ("paper", "default")}
+    assert 36.0 < e["paper"] < 39.0  # METHOD.md: about 40 -> 37.5 degrees
+    assert e["default"] < 4.5  # docs/ours-default.md: 3.91 over seeds 0-2

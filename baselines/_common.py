@@ -187,7 +187,19 @@ def face_neighbourhood(
     def build() -> FaceNeighbourhood:
         m = topology.n_faces
         if kind == "vertex":
-            C = topology.face_adjacency_vertex.tocoo()
+            B = topology.face_adjacency_vertex  # CSR, sorted, diagonal included
+            if B.has_sorted_indices and B.nnz and m:
+                rows = np.repeat(np.arange(m, dtype=np.int64), np.diff(B.indptr))
+                cols = B.indices.astype(np.int64)
+                if not include_self:
+                    keep = cols != rows
+                    rows, cols = rows[keep], cols[keep]
+                indptr = np.zeros(m + 1, dtype=np.int64)
+                np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
+                for arr in (rows, cols, indptr):
+                    arr.setflags(write=False)
+                return FaceNeighbourhood(rows, cols, indptr, m, include_self, kind)
+            C = B.tocoo()
             r, c = C.row.astype(np.int64), C.col.astype(np.int64)
         else:
             p = topology.face_adjacency_edge

@@ -98,6 +98,10 @@ def filter_face_normals(
     X[:, 3] = area
     a32 = area.astype(np.float32)[:, None]
     N = N64.astype(np.float32)
+    # Zero normals (degenerate faces) can only become non-zero, never appear: one test
+    # picks the form of ||n_i - n_j||^2 for the whole run.
+    q0 = np.einsum("ij,ij->i", N, N)
+    all_unit = bool(np.all(q0 > 0.5))
     for it in range(int(iterations)):
         Nt = np.ascontiguousarray(N.T)
         np.take(Nt[0], c32, out=w)
@@ -108,11 +112,11 @@ def filter_face_normals(
             np.take(Nt[k], r32, out=tmp2)
             tmp *= tmp2
             w += tmp
-        q = np.einsum("ij,ij->i", N, N)
-        if np.all(q > 0.5):  # all unit (the usual case): ||n_i - n_j||^2 = 2 - 2 n_i.n_j
+        if all_unit:  # the usual case: ||n_i - n_j||^2 = 2 - 2 n_i.n_j
             w *= a2
             w += b2
-        else:  # zero normals (degenerate faces): |n_i|^2 + |n_j|^2 - 2 n_i.n_j
+        else:  # |n_i|^2 + |n_j|^2 - 2 n_i.n_j
+            q = np.einsum("ij,ij->i", N, N)
             w *= np.float32(-2.0)
             w += np.take(q, r32)
             w += np.take(q, c32)
@@ -124,10 +128,11 @@ def filter_face_normals(
         np.multiply(N, a32, out=X[:, :3])
         Y = S @ X
         Y += S.T @ X  # sum_j s_ij A_j [n_j, 1] over the symmetric pattern
-        new = unit_rows(Y[:, :3].astype(np.float64)).astype(np.float32)
-        lost = ~(np.einsum("ij,ij->i", new, new) > 0)
-        new[lost] = N[lost]
-        N = new
+        Y3 = Y[:, :3]
+        norm = np.sqrt(np.einsum("ij,ij->i", Y3, Y3))
+        ok = norm > 0
+        # a face whose weights all vanish keeps its current normal
+        N = np.where(ok[:, None], Y3 / np.where(ok, norm, 1.0)[:, None], N)
         yield it + 1
     return unit_rows(N.astype(np.float64))
 

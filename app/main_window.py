@@ -34,7 +34,7 @@ from denoise.mesh import MeshError
 
 from . import export
 from .panels import ColorPanel, MethodPanel, NoisePanel, ReportPanel
-from .state import COLOR_MODES, NoiseSettings, ViewerState, parse_method_spec
+from .state import COLOR_MODES, NoiseSettings, SlotResult, ViewerState, parse_method_spec
 from .table import MetricTable, MetricTableModel
 from .views import STANDARD_VIEWS, ComparisonGrid
 from .workers import JobRunner, load_job, noise_job, slot_args, slot_job
@@ -43,6 +43,8 @@ __all__ = ["MainWindow", "ViewerOptions"]
 
 #: Pause after the last slider movement before a run starts (coalesces drags).
 DEBOUNCE_MS = 25
+#: Least interval between progress-bar updates.
+PROGRESS_MS = 100
 RECENT_MAX = 8
 SCALES = (1, 2, 3, 4)
 
@@ -79,6 +81,8 @@ class MainWindow(QMainWindow):
     -------
     first_frame
         The first frame with a mesh was drawn.
+    slot_drawn(key)
+        A slot's new result is drawn (its metrics are still being computed).
     slot_finished(key)
         A slot's result is drawn and in the table.
     all_finished
@@ -88,6 +92,7 @@ class MainWindow(QMainWindow):
 
     first_frame = Signal()
     mesh_loaded = Signal()
+    slot_drawn = Signal(str)
     slot_finished = Signal(str)
     all_finished = Signal()
     error_shown = Signal(str)
@@ -106,6 +111,10 @@ class MainWindow(QMainWindow):
         self._first_frame_done = False
         self._fractions: dict[str, float] = {}
         self._pending: set[str] = set()
+        self._tuning: set[str] = set()  # slots rerun for a parameter edit
+        self._drawn: set[str] = set()  # slots whose preview is on screen
+        self._auto_clim: tuple[float, float] | None = None
+        self._clim_shown: tuple[float, float] | None = None
         self._noise_pending = False
         self._t_start = time.perf_counter()
 
@@ -140,6 +149,10 @@ class MainWindow(QMainWindow):
         self._render_timer.setSingleShot(True)
         self._render_timer.setInterval(0)
         self._render_timer.timeout.connect(self.grid.render)
+        self._progress_timer = QTimer(self)
+        self._progress_timer.setSingleShot(True)
+        self._progress_timer.setInterval(PROGRESS_MS)
+        self._progress_timer.timeout.connect(self._refresh_progress_bar)
         if start:
             QTimer.singleShot(0, lambda: self.open_mesh(self.options.mesh))
 
@@ -260,7 +273,7 @@ class MainWindow(QMainWindow):
         sb = self.statusBar()
         self.status_label = QLabel("")
         self.progress = QProgressBar()
-        self.progress.setRange(0, 1000)
+        self.progress.setRange(0, 100)
         self.progress.setMaximumWidth(260)
         self.progress.setTextVisible(True)
         self.progress.setFormat("idle")
@@ -351,8 +364,13 @@ class MainWindow(QMainWindow):
         self.show_error(message)
 
     def _job_progressed(self, key: str, progress) -> None:
+        if isinstance(progress, SlotResult):  # the method is done, metrics follow
+            self._slot_drawn(key[5:], progress)
+            return
         self._fractions[key] = float(progress.fraction)
-        self._update_progress()
+        if not self._progress_timer.isActive():
+            # QProgressBar repaints synchronously on setValue: at most 10 updates a second
+            self._progress_timer.start()
 
     def _mesh_loaded(self, mesh) -> None:
         self.state.set_mesh(mesh)
@@ -424,9 +442,14 @@ class MainWindow(QMainWindow):
         for i, s in enumerate(self.state.enabled_slots()):
             self._start_slot(s.key, priority=-i)
 
-    def _start_slot(self, key: str, priority: int = 0) -> None:
+    def _start_slot(self, key: str, priority: int = 0, *, tuning: bool = False) -> None:
         st = self.state
         slot = st.slot(key)
+        if tuning:  # keep the colour range while the user tunes
+            self._tuning.add(key)
+        else:
+            self._tuning.discard(key)
+        self._drawn.discard(key)
         st.invalidate(key)
         self._exported = False
         self.table_model.clear_result(key)
@@ -435,16 +458,29 @@ class MainWindow(QMainWindow):
         self.runner.start(f"slot:{key}", slot_job, *slot_args(slot, st.case), priority=priority)
         self._update_progress()
 
-    def _slot_done(self, key: str, res) -> None:
+    def _slot_drawn(self, key: str, res) -> None:
+        """Show a finished run's surface before its metrics arrive."""
         st = self.state
         if not st.slot(key).enabled or st.case is None:
             return
         st.results[key] = res
         self.grid.update_view(key, U=res.result.U, angle=res.angle, distance=res.distance,
                               title=st.view_title(key))
+        tuning = key in self._tuning
+        changed = self._recolor(render=False, rescale=not tuning)
+        self.grid.render([key] if tuning and not changed else None)
+        self._drawn.add(key)
+        self.slot_drawn.emit(key)
+
+    def _slot_done(self, key: str, res) -> None:
+        st = self.state
+        if not st.slot(key).enabled or st.case is None:
+            return
+        if key not in self._drawn:
+            self._slot_drawn(key, res)
+        self._drawn.discard(key)
+        st.results[key] = res
         self.table_model.set_result(key, res.row)
-        self._recolor(render=False)
-        self.grid.render()
         self.slot_finished.emit(key)
         if st.finished():
             self._update_progress()
@@ -459,7 +495,7 @@ class MainWindow(QMainWindow):
             self.runner.cancel(f"slot:{key}")
             self._pending.add(key)
         else:  # first change after a rest: start at once (superseding any stale run)
-            self._start_slot(key, priority=50)
+            self._start_slot(key, priority=50, tuning=True)
         self._debounce.start()
 
     def _run_pending(self) -> None:
@@ -475,7 +511,7 @@ class MainWindow(QMainWindow):
             return
         for key in sorted(self._pending):
             if self.state.slot(key).enabled:
-                self._start_slot(key, priority=50)
+                self._start_slot(key, priority=50, tuning=True)
         self._pending.clear()
 
     def _slot_toggled(self, key: str, on: bool) -> None:
@@ -503,35 +539,60 @@ class MainWindow(QMainWindow):
         self._update_progress()
 
     def _update_progress(self) -> None:
+        """Enable Cancel now; redraw the progress bar within PROGRESS_MS."""
+        self.cancel_button.setEnabled(bool(self.runner.live_keys()))
+        if not self._progress_timer.isActive():
+            self._progress_timer.start()
+
+    def _refresh_progress_bar(self) -> None:
         live = self.runner.live_keys()
         self.cancel_button.setEnabled(bool(live))
         if not live:
             self._fractions.clear()
-            self.progress.setValue(self.progress.maximum() if self.state.finished() else 0)
-            self.progress.setFormat("idle")
-            return
-        slots = [k for k in live if k.startswith("slot:")]
-        if slots:
-            frac = sum(self._fractions.get(k, 0.0) for k in slots) / len(slots)
-            self.progress.setFormat(f"{len(slots)} running · %p%")
+            value, text = (100 if self.state.finished() else 0), "idle"
         else:
-            frac = 0.0
-            self.progress.setFormat("loading…" if "load" in live else "adding noise…")
-        self.progress.setValue(int(round(1000 * min(max(frac, 0.0), 1.0))))
+            slots = [k for k in live if k.startswith("slot:")]
+            if slots:
+                frac = sum(self._fractions.get(k, 0.0) for k in slots) / len(slots)
+                value, text = int(round(100 * min(max(frac, 0.0), 1.0))), f"{len(slots)} running · %p%"
+            else:
+                value, text = 0, ("loading…" if "load" in live else "adding noise…")
+        # QProgressBar.setValue repaints synchronously, with the GIL held (tens of ms
+        # on a software-rendered X server, stalling the workers); with updates off it
+        # schedules an ordinary paint instead.
+        bar = self.progress
+        bar.setUpdatesEnabled(False)
+        bar.setFormat(text)
+        bar.setValue(value)
+        bar.setUpdatesEnabled(True)
+        bar.update()
 
     # ================================================================== colouring
-    def _recolor(self, *_, render: bool = True) -> None:
+    def _recolor(self, *_, render: bool = True, rescale: bool = True) -> bool:
+        """Apply the colouring; return whether the colour range changed.
+
+        With ``rescale=False`` an automatic range keeps its last value (while tuning,
+        so colours stay comparable and only the edited view needs a redraw).
+        """
         st = self.state
         st.color_mode = self.color_panel.mode_key()
         st.cmap = self.color_panel.cmap.currentText()
         st.clim = self.color_panel.user_clim()
         if st.mesh is None:
-            return
-        clim = st.color_range()
+            return False
+        if st.clim is not None:
+            clim = st.clim
+        else:
+            if rescale or self._auto_clim is None:
+                self._auto_clim = st.auto_clim()
+            clim = self._auto_clim
+        changed = clim != self._clim_shown
+        self._clim_shown = clim
         self.color_panel.show_clim(clim)
         self.grid.apply_coloring(st.color_mode, clim, st.cmap, COLOR_MODES[st.color_mode] or "")
         if render:
             self._schedule_render()
+        return changed
 
     def _cycle_color(self) -> None:
         modes = list(COLOR_MODES)
@@ -673,6 +734,7 @@ class MainWindow(QMainWindow):
         self._closing = True
         self._debounce.stop()
         self._render_timer.stop()
+        self._progress_timer.stop()
         try:
             self.runner.cancel_all()
             if not self.runner.wait(10000):

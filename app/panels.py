@@ -376,7 +376,13 @@ class ColorPanel(QGroupBox):
         self.auto = QCheckBox("automatic", self)
         self.auto.setChecked(True)
         self.auto.toggled.connect(self._auto_toggled)
-        form.addRow("range", self.auto)
+        self.fit = QPushButton("Fit now", self)
+        self.fit.setToolTip("fit the automatic range to the views shown (it holds while tuning)")
+        self.fit.clicked.connect(self.changed)
+        auto_row = QHBoxLayout()
+        auto_row.addWidget(self.auto)
+        auto_row.addWidget(self.fit)
+        form.addRow("range", auto_row)
         rng = QHBoxLayout()
         self.low = QDoubleSpinBox(self)
         self.high = QDoubleSpinBox(self)
@@ -411,6 +417,7 @@ class ColorPanel(QGroupBox):
     def _auto_toggled(self, on: bool) -> None:
         self.low.setEnabled(not on)
         self.high.setEnabled(not on)
+        self.fit.setEnabled(on)
         self.changed.emit()
 
     def _range_edited(self, *_):

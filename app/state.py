@@ -38,6 +38,7 @@ __all__ = [
     "make_case",
     "measure",
     "parse_method_spec",
+    "preview",
 ]
 
 #: Colouring of the surfaces: label and unit of the scalar bar (``None``: plain shading).
@@ -258,8 +259,9 @@ class SlotResult:
     ----------
     key : str
         The slot.
-    row : dict
-        The CSV row, as :func:`denoise.pipeline.row_for` makes it.
+    row : dict or None
+        The CSV row, as :func:`denoise.pipeline.row_for` makes it; ``None`` in the
+        preview that lets the view be drawn before the full measurement.
     result : Result
         The method's result (``U``, parameters, timing).
     angle : numpy.ndarray (m,)
@@ -269,22 +271,34 @@ class SlotResult:
     """
 
     key: str
-    row: dict
+    row: dict | None
     result: Result
     angle: np.ndarray
     distance: np.ndarray
 
     @property
     def Eo(self) -> float:
-        return float(self.row["Eo_deg"])
+        """Mean face-normal angle error, degrees (the same mean the pipeline takes)."""
+        if self.row is not None:
+            return float(self.row["Eo_deg"])
+        return float(self.angle.mean())
+
+    @property
+    def measured(self) -> bool:
+        return self.row is not None
 
 
-def measure(key: str, case: Case, result: Result) -> SlotResult:
-    """Measure a result on its case: the pipeline's CSV row and the per-element errors."""
-    row = row_for(case, result)
+def preview(key: str, case: Case, result: Result) -> SlotResult:
+    """The per-element errors of a result, enough to draw it (no CSV row yet)."""
     angle = face_angle_error(case.clean, result.U, case.F)
     distance = vertex_distance(case.clean, result.U)
-    return SlotResult(key, row, result, angle, distance)
+    return SlotResult(key, None, result, angle, distance)
+
+
+def measure(key: str, case: Case, result: Result, draft: SlotResult | None = None) -> SlotResult:
+    """Measure a result on its case: the pipeline's CSV row and the per-element errors."""
+    draft = draft if draft is not None else preview(key, case, result)
+    return SlotResult(key, row_for(case, result), result, draft.angle, draft.distance)
 
 
 def grid_shape(n: int, aspect: float = 16 / 9) -> tuple[int, int]:
@@ -342,12 +356,14 @@ class ViewerState:
         return ["clean"] + [s.key for s in self.enabled_slots()]
 
     def finished(self) -> bool:
-        """Every enabled slot has a result for the current case."""
-        return all(s.key in self.results for s in self.enabled_slots())
+        """Every enabled slot has a measured result for the current case."""
+        return all(s.key in self.results and self.results[s.key].measured
+                   for s in self.enabled_slots())
 
     def rows(self) -> list[dict]:
         """CSV rows of the finished enabled slots, in slot order."""
-        return [self.results[s.key].row for s in self.enabled_slots() if s.key in self.results]
+        return [self.results[s.key].row for s in self.enabled_slots()
+                if s.key in self.results and self.results[s.key].measured]
 
     def scalars(self, key: str) -> np.ndarray | None:
         """Per-face angles or per-vertex distances of a view in the current colour mode."""

@@ -29,6 +29,8 @@ STANDARD_VIEWS = {
     "-Z": ((0, 0, -1), (0, 1, 0)),
 }
 TITLE_PT = 13
+#: Redraw only the changed views after a parameter change (about 1/n of a full frame).
+PARTIAL_RENDER = True
 FIT_ZOOM = 1.0  # VTK fits the bounding sphere; more would crop long bones
 # Array names on every view's PolyData.
 ANGLE, DISTANCE = "angle_deg", "distance"
@@ -93,6 +95,7 @@ class ComparisonGrid(QWidget):
         self.parallel = False
         self._faces: np.ndarray | None = None
         self._saved_camera = None
+        self.last_drawn: list[str] = []  # views drawn by the last render()
         # The interactor (and its GL context) is made by the first set_views.
         self._placeholder = QLabel("loading…", self)
         self._placeholder.setAlignment(Qt.AlignmentFlag.AlignCenter)
@@ -214,11 +217,33 @@ class ComparisonGrid(QWidget):
             self.scalar_bar.SetVisibility(colored)
             self.scalar_bar.SetTitle(bar_title or " ")
 
-    def render(self) -> None:
-        """Draw every view now, then emit :attr:`rendered`."""
-        if self.plotter is not None and not getattr(self.plotter, "_closed", True):
-            self.plotter._render()
-            self.rendered.emit()
+    def render(self, keys: list[str] | None = None) -> None:
+        """Draw the views now, then emit :attr:`rendered`.
+
+        Parameters
+        ----------
+        keys : list of str, optional
+            Draw only these views; the others keep the pixels of the last frame (VTK
+            renders into its own framebuffer, and a renderer that is not drawn leaves
+            its viewport as it was).  Only valid when nothing else changed since the
+            last full frame: camera, colour range and the other views.
+        """
+        p = self.plotter
+        if p is None or getattr(p, "_closed", True):
+            return
+        self.last_drawn = list(self.keys) if keys is None or not PARTIAL_RENDER else list(keys)
+        if keys is not None and PARTIAL_RENDER:
+            draw = {self.keys.index(k) for k in keys if k in self.keys}
+            for i, r in enumerate(p.renderers):
+                r.SetDraw(i in draw)
+            try:
+                p._render()
+            finally:
+                for r in p.renderers:
+                    r.SetDraw(True)  # interaction and expose events draw everything
+        else:
+            p._render()
+        self.rendered.emit()
 
     # ---------------------------------------------------------------- camera
     def standard_view(self, name: str) -> None:
@@ -291,6 +316,22 @@ class ComparisonGrid(QWidget):
         rows = slice(int(round(h * (1 - y1))), int(round(h * (1 - y0))))
         cols = slice(int(round(w * x0)), int(round(w * x1)))
         return np.ascontiguousarray(img[rows, cols])
+
+    def last_frame(self) -> np.ndarray:
+        """The pixels on screen now, without rendering again (RGB, top row first)."""
+        from vtkmodules.util.numpy_support import vtk_to_numpy
+        from vtkmodules.vtkRenderingCore import vtkWindowToImageFilter
+
+        grab = vtkWindowToImageFilter()
+        grab.SetInput(self.plotter.ren_win)
+        grab.ShouldRerenderOff()
+        grab.ReadFrontBufferOff()
+        grab.SetInputBufferTypeToRGB()
+        grab.Update()
+        img = grab.GetOutput()
+        w, h, _ = img.GetDimensions()
+        arr = vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, -1)
+        return np.ascontiguousarray(arr[::-1])
 
     def viewport_boxes(self, height: int, width: int) -> dict[str, tuple[slice, slice]]:
         """Pixel rows and columns of each view in an image of the given size."""

@@ -21,7 +21,16 @@ from denoise.mesh import MeshError
 from denoise.pipeline import Case
 from denoise.registry import Progress, get_method
 
-from .state import MeshData, NoiseSettings, Slot, SlotResult, load_mesh_data, make_case, measure
+from .state import (
+    MeshData,
+    NoiseSettings,
+    Slot,
+    SlotResult,
+    load_mesh_data,
+    make_case,
+    measure,
+    preview,
+)
 
 __all__ = ["JobRunner", "load_job", "noise_job", "slot_job"]
 
@@ -38,10 +47,12 @@ def noise_job(mesh: MeshData, noise: NoiseSettings) -> Case:
 
 def slot_job(
     key: str, method: str, preset: str, overrides: dict, case: Case
-) -> Generator[Progress, None, SlotResult]:
+) -> Generator[Progress | SlotResult, None, SlotResult]:
     """Run one method on a case, yielding its progress; return the measured result.
 
-    Closing this generator closes the method's generator at its current ``yield``.
+    After the method's last step, a :class:`SlotResult` without CSV row is yielded
+    (the view can be drawn while the metrics are computed).  Closing this generator
+    closes the method's generator at its current ``yield``.
     """
     gen = get_method(method).steps(case.noisy, case.F, preset=preset, topology=case.topology,
                                    **overrides)
@@ -55,7 +66,9 @@ def slot_job(
             yield progress
     finally:
         gen.close()
-    return measure(key, case, result)
+    draft = preview(key, case, result)
+    yield draft
+    return measure(key, case, result, draft)
 
 
 def _message(exc: BaseException) -> str:

@@ -54,8 +54,8 @@ def bench_launch(n: int, mesh: str | None) -> tuple[list[float], list[float]]:
     return wall, cpu
 
 
-def bench_redraw(n: int, mesh: str | None) -> tuple[list[float], list[float], int]:
-    """Milliseconds slider -> redraw of ``ours`` and the method's own milliseconds."""
+def bench_redraw(n: int, mesh: str | None):
+    """Milliseconds: slider -> redrawn ``ours`` view, the method's own time, slider -> table row."""
     from PySide6.QtCore import QEventLoop, QSettings, QTimer
     from PySide6.QtWidgets import QApplication
 
@@ -91,20 +91,25 @@ def bench_redraw(n: int, mesh: str | None) -> tuple[list[float], list[float], in
     name = "bandwidth_scale" if "bandwidth_scale" in names else names[0]
     editor = panel.editors[name]
     base = panel.slot.values()[name]
-    total, method = [], []
+    total, method, row_ms = [], [], []
     for i in range(n):
         value = base * (1.1 if i % 2 == 0 else 1.0)
+        marks = {}
+        drawn = win.slot_drawn.connect(
+            lambda k, m=marks: m.setdefault("drawn", time.perf_counter()) if k == key else None)
         t0 = time.perf_counter()
         if editor.spin is not None:
             editor.spin.setValue(value)  # the log editor's box; moves the slider too
         else:
             editor.slider.setValue(value)
         wait_for(win.slot_finished, check=lambda k: k == key)
-        total.append(1000 * (time.perf_counter() - t0))
+        win.slot_drawn.disconnect(drawn)
+        total.append(1000 * (marks["drawn"] - t0))
+        row_ms.append(1000 * (time.perf_counter() - t0))
         method.append(1000 * win.state.results[key].row["seconds"])
     vertices = win.state.mesh.report.vertices
     win.close()
-    return total, method, vertices
+    return total, method, row_ms, vertices
 
 
 def main(argv=None) -> int:
@@ -123,15 +128,16 @@ def main(argv=None) -> int:
           f"(min {min(launch):.2f}, max {max(launch):.2f}), median {statistics.median(cpu):.2f} s "
           f"CPU; target <= {LAUNCH_TARGET_S} s")
 
-    total, method, nv = bench_redraw(args.changes, args.mesh)
+    total, method, row_ms, nv = bench_redraw(args.changes, args.mesh)
     med_total, med_method = statistics.median(total), statistics.median(method)
     print(f"slider -> redrawn ours view ({nv} vertices): median {med_total:.0f} ms over "
           f"{len(total)} (min {min(total):.0f}, max {max(total):.0f}); ours itself median "
-          f"{med_method:.0f} ms, GUI overhead ~{med_total - med_method:.0f} ms; "
-          f"target <= {REDRAW_TARGET_MS:.0f} ms")
+          f"{med_method:.0f} ms, the rest ~{med_total - med_method:.0f} ms; table row after "
+          f"{statistics.median(row_ms):.0f} ms; target <= {REDRAW_TARGET_MS:.0f} ms")
     if args.json:
         Path(args.json).write_text(json.dumps({
-            "launch_s": launch, "launch_cpu_s": cpu, "redraw_ms": total, "ours_ms": method, "vertices": nv,
+            "launch_s": launch, "launch_cpu_s": cpu, "redraw_ms": total, "row_ms": row_ms,
+            "ours_ms": method, "vertices": nv,
         }, indent=1))
     return 0
 

@@ -108,11 +108,19 @@ def test_slider_change_reruns_that_view_only(qtbot, tmp_path, sphere_path, slow_
     before = win.state.results[key].row
     noisy_result = win.state.results["noisy"]
     editor = win.method_panels[key].editors["steps"]
+    drawn = []
+    win.slot_drawn.connect(lambda k: drawn.append(list(win.grid.last_drawn)))
     with qtbot.waitSignal(win.slot_finished, timeout=30000,
                           check_params_cb=lambda k: k == key):
         editor.slider.setValue(math.log10(20))  # the log slider moves the exponent
+    assert drawn == [[key]]  # one redraw, of that view only
     after = win.state.results[key].row
     assert json.loads(after["params"])["steps"] == 20 == after["iterations"]
+    # only the edited view was redrawn, and the frame equals a full redraw
+    partial = win.grid.last_frame()
+    win.grid.render()
+    full = win.grid.last_frame()
+    assert np.abs(partial.astype(int) - full.astype(int)).max() <= 1
     assert after["Eo_deg"] != before["Eo_deg"]
     assert win.state.results["noisy"] is noisy_result  # not rerun
     ref = cli_row(sphere_path, win.state.noise, after)

@@ -141,6 +141,10 @@ class MainWindow(QMainWindow):
         self._build_actions()
         self._build_status()
         self.color_panel.set_mode(self.options.color)
+        if self.options.exit_after_export:  # figure making: the grid takes the window
+            for dock in (self.controls_dock, self.table_dock, self.report_dock):
+                dock.hide()
+            self.view_toolbar.hide()
         self._debounce = QTimer(self)
         self._debounce.setSingleShot(True)
         self._debounce.setInterval(DEBOUNCE_MS)
@@ -246,6 +250,7 @@ class MainWindow(QMainWindow):
         v = bar.addMenu("&View")
         tb = self.addToolBar("View")
         tb.setObjectName("view-toolbar")
+        self.view_toolbar = tb
         keys = {"+X": "X", "-X": "Shift+X", "+Y": "Y", "-Y": "Shift+Y", "+Z": "Z", "-Z": "Shift+Z"}
         for name in STANDARD_VIEWS:
             act = self._action(v, f"View from {name}", lambda _=False, n=name: self.grid.standard_view(n),

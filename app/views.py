@@ -56,6 +56,7 @@ def _title_actor(text: str) -> vtkTextActor:
     prop.SetColor(1.0, 1.0, 1.0)
     prop.SetVerticalJustificationToTop()
     prop.SetJustificationToLeft()
+    prop.ShadowOn()  # readable on a light or transparent background too
     return actor
 
 
@@ -165,6 +166,9 @@ class ComparisonGrid(QWidget):
             vertical=False, position_x=0.15, position_y=0.02, width=0.7, height=0.14,
             title_font_size=12, label_font_size=11, color="white",
         )
+        for tp in (self.scalar_bar.GetTitleTextProperty(), self.scalar_bar.GetLabelTextProperty()):
+            tp.ShadowOn()
+        self.scalar_bar.SetTextPositionToSucceedScalarBar()  # labels below, title above
         p.link_views()
         if same_mesh and self._saved_camera is not None:
             p.renderers[0].camera = self._saved_camera
@@ -306,9 +310,18 @@ class ComparisonGrid(QWidget):
         p = self.plotter
         if p is None:
             raise RuntimeError("nothing is shown yet")
-        self.render()  # pyvista's screenshot reads the last frame
-        img = p.screenshot(None, transparent_background=transparent, scale=int(scale),
-                           return_img=True)
+        scale = int(scale)
+        for t in self.titles.values():  # titles have a pixel size: scale them with the image
+            t.GetTextProperty().SetFontSize(TITLE_PT * scale)
+        try:
+            self.render()  # pyvista's screenshot reads the last frame
+            img = p.screenshot(None, transparent_background=transparent, scale=scale,
+                               return_img=True)
+        finally:
+            for t in self.titles.values():
+                t.GetTextProperty().SetFontSize(TITLE_PT)
+            if scale != 1:
+                self.render()
         if key is None:
             return np.ascontiguousarray(img)
         h, w = img.shape[:2]

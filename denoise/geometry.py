@@ -146,7 +146,8 @@ class Topology:
 
         ``adjacency.data`` holds, for every stored entry, the index of its edge in
         :attr:`edges`, so per-edge values map onto the CSR pattern with one gather:
-        ``values[adjacency.data]``.
+        ``values[adjacency.data]``.  Edge 0 is stored as the value 0, so test the
+        pattern through ``indptr``/``indices``, never with ``adjacency != 0``.
         """
         n, E = self.n_vertices, self.edges
         ids = np.arange(len(E), dtype=np.int64)

@@ -43,6 +43,7 @@ __all__ = [
     "Progress",
     "Result",
     "register",
+    "unregister",
     "get_method",
     "all_methods",
     "method_names",
@@ -315,6 +316,14 @@ def register(method: Method) -> Method:
         raise ValueError(f"a method named {method.name!r} is registered already")
     _REGISTRY[method.name] = method
     return method
+
+
+def unregister(name: str) -> Method:
+    """Remove and return a registered method (for tests and plug-ins that come and go)."""
+    _load_providers()
+    if name not in _REGISTRY:
+        raise MeshError(f"unknown method {name!r}")
+    return _REGISTRY.pop(name)
 
 
 def _load_providers() -> None:

@@ -139,4 +139,4 @@ def slow_method():
     registry.register(m)
     SLOW_CLOSED.clear()
     yield SimpleNamespace(method=m, closed=SLOW_CLOSED)
-    registry._REGISTRY.pop(SLOW, None)  # the registry has no public unregister
+    registry.unregister(SLOW)

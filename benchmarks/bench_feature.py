@@ -26,8 +26,10 @@ from __future__ import annotations
 
 import argparse
 import glob
+import os
 import statistics
 import sys
+import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -139,27 +141,39 @@ def feature_table(rows) -> str:
 
 
 def timing_table(meshes, seeds, log=sys.stderr) -> str:
-    """Cold and warm medians of gnf, rmd (and per rmd iteration) at noise 0.5."""
-    lines = ["| mesh | V | method | cold s (median) | warm s (median) | per iteration (warm) |",
-             "|---|---|---|---|---|---|"]
+    """Cold and warm medians (wall and CPU) of gnf, rmd and msal at noise 0.5.
+
+    Cold: a fresh topology (every cached structure is built inside the timed run).  Warm:
+    a second run on the same topology.  CPU is this process's CPU time over the run; on
+    a shared, loaded machine it is closer to what the run would take alone than wall.
+    """
+    lines = ["| mesh | V | method | cold wall s | cold CPU s | warm wall s | warm CPU s "
+             "| warm wall s per iteration |", "|---|---|---|---|---|---|---|---|"]
     for path in meshes:
         V, F = read_mesh(path)
         for name in ("gnf", "rmd", "msal"):
             m = get_method(name)
-            cold, warm, its = [], [], 1
+            cold, cold_cpu, warm, warm_cpu, its = [], [], [], [], 1
             for seed in seeds:
                 Vn = add_noise(V, F, 0.5, model="normal", seed=seed)
                 topo = Topology(F, len(V))
+                c0 = time.process_time()
                 a = m.run(Vn, F, topology=topo)
+                c1 = time.process_time()
                 b = m.run(Vn, F, topology=topo)
+                c2 = time.process_time()
                 cold.append(a.seconds)
                 warm.append(b.seconds)
+                cold_cpu.append(c1 - c0)
+                warm_cpu.append(c2 - c1)
                 its = max(1, b.iterations)
-                print(f"{path.stem} {name} s{seed}: {a.seconds:.2f} / {b.seconds:.2f} s",
-                      file=log, flush=True)
-            w = statistics.median(warm)
-            lines.append(f"| {path.stem} | {len(V)} | {name} | {statistics.median(cold):.2f} "
-                         f"| {w:.2f} | {w / its:.3f} ({its} it.) |")
+                print(f"{path.stem} {name} s{seed}: {a.seconds:.2f} / {b.seconds:.2f} s "
+                      f"(load {os.getloadavg()[0]:.1f})", file=log, flush=True)
+            med = statistics.median
+            lines.append(
+                f"| {path.stem} | {len(V)} | {name} | {med(cold):.2f} | {med(cold_cpu):.2f} "
+                f"| {med(warm):.2f} | {med(warm_cpu):.2f} | {med(warm) / its:.3f} ({its} it.) |"
+            )
     return "\n".join(lines)
 
 
@@ -181,7 +195,13 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     seeds = list(range(args.seeds))
     if args.timing:
+        load = os.getloadavg()
+        print(f"# load average at start: {load[0]:.1f} (1 min), {load[1]:.1f} (5 min) on "
+              f"{os.cpu_count()} cores; medians over seeds {seeds}")
+        print()
         print(timing_table(expand([BONES]), seeds))
+        print()
+        print(f"# load average at end: {os.getloadavg()[0]:.1f}")
         return 0
     known = set(method_names())
     methods = [m for m in args.methods.split(",") if m and m in known]

@@ -147,11 +147,13 @@ def patch_structure(topology: Topology) -> PatchStructure:
                 a, b = members[:, iu], members[:, ju]
                 key = np.minimum(a, b) * m + np.maximum(a, b)
                 pos = np.minimum(np.searchsorted(keys, key), max(0, len(keys) - 1))
-                pair_ids = np.where(a != b, pos, len(keys))
+                # int32 halves the largest cached array (pairs number far below 2**31)
+                pair_ids = np.where(a != b, pos, len(keys)).astype(np.int32)
                 pair_ids.setflags(write=False)
             members.setflags(write=False)
             blocks.append((faces, members, pair_ids))
-        face_pairs = np.stack([srow, scol], axis=1)
+        face_pairs = np.stack([srow, scol], axis=1).astype(np.int32)
+        del S, srow, scol, keys
         pairs = topology.face_adjacency_edge
         if len(pairs):
             inner = A[pairs[:, 0]].multiply(A[pairs[:, 1]]).T.tocsr()  # (m, P)

@@ -128,6 +128,7 @@ def iterate(
     """
     U = np.array(V, dtype=np.float64, copy=True)
     ps = patch_structure(topology)
+    yield Progress(0.0, "guided filtering: patches ready", 0)
     C = centroids(U, F)
     base = mean_edge_centroid_distance(C, ps.pairs, mean_edge_length(U, topology))
     if neighbourhood == "geometric":
@@ -136,6 +137,7 @@ def iterate(
         t = face_neighbourhood(topology, "vertex", include_self=True)
         nb = FacePairs(t.rows, t.cols, t.indptr, t.n_faces)
     rows, cols = nb.rows, nb.cols
+    yield Progress(0.0, "guided filtering: neighbourhoods ready", 0)
     inv_r = 1.0 / (2.0 * sigma_r**2)
     total = int(normal_iterations)
     s_abs = base * sigma_s

@@ -129,12 +129,20 @@ def patch_structure(topology: Topology) -> PatchStructure:
         indptr, cols = nb.indptr, nb.cols
         size = np.diff(indptr)
         A = sp.csr_matrix((np.ones(len(cols)), cols, indptr), shape=(m, m))
-        # every pair of faces that share a patch: the upper triangle of A @ A
-        S = sp.triu(A @ A, k=1).tocsr()
-        S.sort_indices()
-        srow = np.repeat(np.arange(m, dtype=np.int64), np.diff(S.indptr))
-        scol = S.indices.astype(np.int64)
-        keys = srow * m + scol  # sorted: CSR order
+        # every pair of faces that share a patch: the upper triangle of A @ A, by blocks
+        # of rows to bound the memory on large meshes
+        keys = []
+        for lo in range(0, m, _ROWS):
+            hi = min(m, lo + _ROWS)
+            S = (A[lo:hi] @ A).tocsr()
+            S.sort_indices()
+            r = np.repeat(np.arange(lo, hi, dtype=np.int64), np.diff(S.indptr))
+            c = S.indices.astype(np.int64)
+            up = c > r
+            keys.append(r[up] * m + c[up])
+        keys = np.concatenate(keys) if keys else np.zeros(0, np.int64)  # sorted
+        srow = keys // m
+        scol = keys - srow * m
         blocks = []
         for faces in _blocks(size):
             kmax = int(size[faces].max())
@@ -153,7 +161,7 @@ def patch_structure(topology: Topology) -> PatchStructure:
             members.setflags(write=False)
             blocks.append((faces, members, pair_ids))
         face_pairs = np.stack([srow, scol], axis=1).astype(np.int32)
-        del S, srow, scol, keys
+        del srow, scol, keys
         pairs = topology.face_adjacency_edge
         if len(pairs):
             inner = A[pairs[:, 0]].multiply(A[pairs[:, 1]]).T.tocsr()  # (m, P)
@@ -256,8 +264,9 @@ def radius_neighbourhood(C: np.ndarray, topology: Topology, radius: float) -> Fa
     The set grown from face ``i`` by repeatedly adding faces that share a vertex with a
     face already in the set and whose centroid lies within ``radius`` of ``c_i`` (the
     breadth-first search of the reference implementation of Zhang et al. 2015), face
-    ``i`` itself included.  Vectorised over all faces at once: each round is one sparse
-    product of the new frontier with the vertex adjacency of the faces.
+    ``i`` itself included.  Vectorised over the faces: each round is one sparse product
+    of the new frontier with the vertex adjacency of the faces, done for blocks of
+    ``_ROWS`` faces at a time to bound the memory on large meshes.
 
     Parameters
     ----------
@@ -275,21 +284,39 @@ def radius_neighbourhood(C: np.ndarray, topology: Topology, radius: float) -> Fa
     nb = face_neighbourhood(topology, "vertex", include_self=False)
     A = sp.csr_matrix((np.ones(len(nb.cols)), nb.cols, nb.indptr), shape=(m, m))
     r2 = float(radius) ** 2
-    ids = np.arange(m, dtype=np.int64)
-    keys = [ids * m + ids]
-    # round 1: the vertex neighbours within the radius
-    rows, cols = nb.rows, nb.cols
+    parts = []
+    for lo in range(0, m, _ROWS):
+        hi = min(m, lo + _ROWS)
+        parts.append(_radius_rows(C, A, nb, r2, lo, hi))
+    reached = np.concatenate(parts) if parts else np.zeros(0, np.int64)
+    rows = reached // m
+    cols = reached - rows * m
+    indptr = np.zeros(m + 1, np.int64)
+    np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
+    return FacePairs(rows, cols, indptr, m)
+
+
+# Seed faces per block of the radius search (bounds its temporaries to ~100 MB).
+_ROWS = 1 << 16
+
+
+def _radius_rows(C, A, nb, r2, lo, hi) -> np.ndarray:
+    """Sorted keys ``i * m + j`` of the radius neighbourhoods of the faces ``lo..hi-1``."""
+    m = A.shape[0]
+    ids = np.arange(lo, hi, dtype=np.int64)
+    a, b = nb.indptr[lo], nb.indptr[hi]
+    rows, cols = nb.rows[a:b], nb.cols[a:b]
     diff = gather(C, rows) - gather(C, cols)
     keep = rowdot(diff, diff) <= r2
     rows, cols = rows[keep], cols[keep]
-    reached = np.sort(np.concatenate([keys[0], rows * m + cols]))
+    reached = np.sort(np.concatenate([ids * m + ids, rows * m + cols]))
     while len(rows):
-        frontier = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(m, m))
+        frontier = sp.csr_matrix((np.ones(len(rows)), (rows - lo, cols)), shape=(hi - lo, m))
         cand = (frontier @ A).tocoo()
-        r, c = cand.row.astype(np.int64), cand.col.astype(np.int64)
+        r = cand.row.astype(np.int64) + lo
+        c = cand.col.astype(np.int64)
         key = r * m + c
-        pos = np.searchsorted(reached, key)
-        pos = np.minimum(pos, len(reached) - 1)
+        pos = np.minimum(np.searchsorted(reached, key), len(reached) - 1)
         new = reached[pos] != key
         r, c, key = r[new], c[new], key[new]
         diff = gather(C, r) - gather(C, c)
@@ -297,11 +324,7 @@ def radius_neighbourhood(C: np.ndarray, topology: Topology, radius: float) -> Fa
         rows, cols = r[keep], c[keep]
         if len(rows):
             reached = np.sort(np.concatenate([reached, key[keep]]))
-    rows = reached // m
-    cols = reached - rows * m
-    indptr = np.zeros(m + 1, np.int64)
-    np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
-    return FacePairs(rows, cols, indptr, m)
+    return reached
 
 
 # -------------------------------------------------------------------------- edges

@@ -275,3 +275,23 @@ def test_vertex_normals_helper_sanity():
     V, F = grid_plane(5)
     n = vertex_normals(V, F)
     assert np.allclose(np.abs(n[:, 2]), 1.0)
+
+
+def test_blocked_builds_equal_single_block(monkeypatch):
+    # the radius search and the patch pairs are built in blocks of rows on large
+    # meshes; tiny blocks must give the same structures as one block
+    V, F = icosphere(2)
+    V = add_noise(V, F, 0.5, seed=11)
+    C = V[F].mean(axis=1)
+    one_nb = _guided.radius_neighbourhood(C, Topology(F, len(V)), 0.3)
+    one_ps = _guided.patch_structure(Topology(F, len(V)))
+    monkeypatch.setattr(_guided, "_ROWS", 7)
+    many_nb = _guided.radius_neighbourhood(C, Topology(F, len(V)), 0.3)
+    many_ps = _guided.patch_structure(Topology(F, len(V)))
+    np.testing.assert_array_equal(one_nb.rows, many_nb.rows)
+    np.testing.assert_array_equal(one_nb.cols, many_nb.cols)
+    np.testing.assert_array_equal(one_ps.face_pairs, many_ps.face_pairs)
+    N = face_normals(V, F)
+    np.testing.assert_array_equal(
+        _guided.patch_consistency(N, one_ps), _guided.patch_consistency(N, many_ps)
+    )

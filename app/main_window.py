@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -34,10 +35,27 @@ from denoise.mesh import MeshError
 
 from . import export
 from .panels import ColorPanel, MethodPanel, NoisePanel, ReportPanel
-from .state import COLOR_MODES, NoiseSettings, SlotResult, ViewerState, parse_method_spec
-from .table import MetricTable, MetricTableModel
+from .state import (
+    COLOR_MODES,
+    SCAN_MODES,
+    TRUTH_MODES,
+    NoiseSettings,
+    SlotResult,
+    ViewerState,
+    make_scan_case,
+    parse_method_spec,
+)
+from .table import COLUMNS, MetricTable, MetricTableModel
 from .views import STANDARD_VIEWS, ComparisonGrid
-from .workers import JobRunner, load_job, noise_job, slot_args, slot_job
+from .workers import (
+    JobRunner,
+    figure_numerics_job,
+    load_job,
+    noise_job,
+    slot_args,
+    slot_job,
+    tune_job,
+)
 
 __all__ = ["MainWindow", "ViewerOptions"]
 
@@ -47,6 +65,8 @@ DEBOUNCE_MS = 25
 PROGRESS_MS = 100
 RECENT_MAX = 8
 SCALES = (1, 2, 3, 4)
+#: Table columns shown for a real scan (no ground truth: the others would be n/a).
+SCAN_COLUMNS = ("method", "preset", "Q", "seconds", "iterations")
 
 
 @dataclass
@@ -88,9 +108,18 @@ class MainWindow(QMainWindow):
     all_finished
         Every enabled slot has a result for the current input.
     error_shown(message)
+    tuned(key, result)
+        A Tune search finished and its values are applied (``result`` a TuneResult).
+    figures_written(paths)
+        The Figures menu wrote its files (a dict, figure name to path).
+    session_checked(matched, differences)
+        After a loaded session ran: stored rows matched and the differing values.
     """
 
     first_frame = Signal()
+    tuned = Signal(str, object)
+    figures_written = Signal(object)
+    session_checked = Signal(int, list)
     mesh_loaded = Signal()
     slot_drawn = Signal(str)
     slot_finished = Signal(str)
@@ -117,6 +146,13 @@ class MainWindow(QMainWindow):
         self._clim_shown: tuple[float, float] | None = None
         self._noise_pending = False
         self._t_start = time.perf_counter()
+        self._load_as_scan = False
+        self._session_check: list[dict] | None = None
+        self._figures_dir: Path | None = None
+        self.tuned_results: dict = {}  # slot key -> TuneResult applied
+        from denoise.tune import DEFAULT_BUDGET
+
+        self.tune_budget = DEFAULT_BUDGET
 
         if self.options.methods:
             keys = parse_method_spec(self.options.methods, self.state.slots)
@@ -171,12 +207,9 @@ class MainWindow(QMainWindow):
         self.color_panel.changed.connect(self._recolor)
         lay.addWidget(self.color_panel)
         self.method_panels: dict[str, MethodPanel] = {}
+        self._panel_layout = lay
         for slot in self.state.slots:
-            panel = MethodPanel(slot)
-            panel.edited.connect(self._slot_edited)
-            panel.toggled_slot.connect(self._slot_toggled)
-            self.method_panels[slot.key] = panel
-            lay.addWidget(panel)
+            self._add_panel(slot)
         lay.addStretch(1)
         scroll = QScrollArea()
         scroll.setWidgetResizable(True)
@@ -206,6 +239,26 @@ class MainWindow(QMainWindow):
         self.controls_dock.raise_()
         self.resizeDocks([self.table_dock], [230], Qt.Orientation.Vertical)
 
+    def _add_panel(self, slot) -> MethodPanel:
+        panel = MethodPanel(slot)
+        panel.edited.connect(self._slot_edited)
+        panel.toggled_slot.connect(self._slot_toggled)
+        panel.tune_requested.connect(self.tune_slot)
+        self.method_panels[slot.key] = panel
+        n = self._panel_layout.count()
+        if n and self._panel_layout.itemAt(n - 1).spacerItem() is not None:
+            self._panel_layout.insertWidget(n - 1, panel)  # above the stretch
+        else:
+            self._panel_layout.addWidget(panel)
+        return panel
+
+    def _ensure_panel(self, key: str):
+        """The slot ``key`` with its panel (made when missing, e.g. by a session)."""
+        slot = self.state.ensure_slot(key)
+        if key not in self.method_panels:
+            self._add_panel(slot)
+        return slot
+
     def _action(self, menu, text: str, slot, shortcut=None, *, checkable=False, tip=""):
         act = QAction(text, self)
         if shortcut is not None:
@@ -223,8 +276,15 @@ class MainWindow(QMainWindow):
         m = bar.addMenu("&File")
         self._action(m, "&Open…", self.open_dialog, QKeySequence.StandardKey.Open)
         self._action(m, "Open the default bone", lambda: self.open_mesh(None))
+        self._action(m, "Open noisy &scan (no ground truth)…", self.open_scan_dialog,
+                     tip="a real scan: the methods run on it as it is; no clean mesh, "
+                         "so only Q and the displacement from the input are shown")
         self.recent_menu = m.addMenu("Open &recent")
         self._refresh_recent()
+        m.addSeparator()
+        self._action(m, "Save session…", self.save_session_dialog,
+                     tip="mesh (path and sha256), noise, methods and every parameter, as JSON")
+        self._action(m, "&Load session…", self.load_session_dialog)
         m.addSeparator()
         self._action(m, "Export &screenshot of the grid…", self.export_grid_dialog, "Ctrl+E")
         self._action(m, "Export screenshot of one &view…", self.export_view_dialog, "Ctrl+Shift+E")
@@ -270,6 +330,12 @@ class MainWindow(QMainWindow):
         for dock in (self.controls_dock, self.table_dock, self.report_dock):
             v.addAction(dock.toggleViewAction())
 
+        fm = bar.addMenu("F&igures")
+        self._action(fm, "Paper's &figures into a folder…", lambda: self.figures_dialog(True),
+                     tip="Fig. 1 and 3 (Laplacian of ours/paper), 6-8 (comparison with inset), "
+                         "9-13 (normal errors) of the results shown (denoise.figures)")
+        self._action(fm, "Comparison and error plots only…", lambda: self.figures_dialog(False))
+
         r = bar.addMenu("&Run")
         self._action(r, "&Run all again", self.run_all, "F5")
         self.cancel_action = self._action(r, "&Cancel", self.cancel, "Esc")
@@ -298,10 +364,26 @@ class MainWindow(QMainWindow):
         if path:
             self.open_mesh(path)
 
-    def open_mesh(self, path=None) -> None:
-        """Load ``path`` (the default bone when ``None``) in the background."""
+    def open_scan_dialog(self) -> None:
+        pattern = " ".join(f"*{e}" for e in READ_FORMATS)
+        path, _ = QFileDialog.getOpenFileName(self, "Open a noisy scan (no ground truth)", "",
+                                              f"Meshes ({pattern});;All files (*)")
+        if path:
+            self.open_mesh(path, scan=True)
+
+    def open_mesh(self, path=None, *, scan: bool = False) -> None:
+        """Load ``path`` (the default bone when ``None``) in the background.
+
+        Parameters
+        ----------
+        path : str or os.PathLike, optional
+        scan : bool
+            The file is a real noisy scan: the methods run on it as it is, there is no
+            clean mesh, and only Q and the displacement from the input are shown.
+        """
         if self._closing:
             return
+        self._load_as_scan = bool(scan)
         self.status_label.setText(f"reading {path or default_mesh_path().name}…")
         self.runner.cancel_all()
         self.runner.start("load", load_job, path, priority=100)
@@ -354,12 +436,20 @@ class MainWindow(QMainWindow):
             self._case_ready(value)
         elif key.startswith("slot:"):
             self._slot_done(key[5:], value)
+        elif key.startswith("tune:"):
+            self._tune_done(key[5:], value)
+        elif key == "figures":
+            self._draw_figures(value)
         self._update_progress()
 
     def _job_failed(self, key: str, message: str) -> None:
         if self._closing:
             return
-        if key.startswith("slot:"):
+        if key.startswith("tune:"):
+            k = key[5:]
+            self.method_panels[k].show_tuned("tuning failed")
+            message = f"tuning {self.state.slot(k).title()} failed: {message}"
+        elif key.startswith("slot:"):
             k = key[5:]
             self.grid.update_view(k, title=f"{self.state.slot(k).title()} · failed")
             self._schedule_render()
@@ -378,7 +468,9 @@ class MainWindow(QMainWindow):
             self._progress_timer.start()
 
     def _mesh_loaded(self, mesh) -> None:
-        self.state.set_mesh(mesh)
+        scan = self._load_as_scan
+        self.state.set_mesh(mesh, scan=scan)
+        self._apply_scan_mode(scan)
         if mesh.path is not None:
             self._remember(mesh.path)
             self.setWindowTitle(f"carpal-denoise viewer — {mesh.path.name}")
@@ -424,13 +516,32 @@ class MainWindow(QMainWindow):
         st = self.state
         if st.mesh is None:
             return
-        st.set_noise(self.noise_panel.noise())
         self._exported = False
         self.runner.cancel_all("slot:")
         self.table_model.clear_result()
+        if st.scan:  # the scan is the input: nothing to compute
+            self._case_ready(make_scan_case(st.mesh))
+            return
+        st.set_noise(self.noise_panel.noise())
         for k in st.view_keys()[1:]:
             self.grid.update_view(k, title=st.view_title(k))
         self.runner.start("noise", noise_job, st.mesh, st.noise, priority=100)
+
+    def _apply_scan_mode(self, scan: bool) -> None:
+        """Switch the controls between a clean mesh with noise and a real scan."""
+        self.noise_panel.setEnabled(not scan)
+        self.noise_panel.setToolTip("a real scan is used as it is: no noise is injected"
+                                    if scan else "")
+        self.color_panel.set_modes(SCAN_MODES if scan else TRUTH_MODES)
+        for c, (name, *_rest) in enumerate(COLUMNS):
+            self.table.setColumnHidden(c, scan and name not in SCAN_COLUMNS)
+        self.table_dock.setWindowTitle(
+            "Metrics — real scan, no ground truth: Q only" if scan else "Metrics")
+        for panel in self.method_panels.values():
+            panel.tune_button.setEnabled(not scan)
+            panel.tune_button.setToolTip(
+                "tuning needs a clean mesh to measure Ef against; a real scan has none"
+                if scan else panel.tune_button.toolTip())
 
     def _case_ready(self, case) -> None:
         self.state.set_case(case)
@@ -490,6 +601,7 @@ class MainWindow(QMainWindow):
         if st.finished():
             self._update_progress()
             self.status_label.setText("all methods finished")
+            self._check_session()
             self.all_finished.emit()
             self._script_exports()
 
@@ -536,6 +648,8 @@ class MainWindow(QMainWindow):
         live = self.runner.live_keys()
         self.runner.cancel_all()
         for key in live:
+            if key.startswith("tune:"):
+                self.method_panels[key[5:]].show_tuned("tuning stopped")
             if key.startswith("slot:"):
                 k = key[5:]
                 self.grid.update_view(k, title=f"{self.state.slot(k).title()} · cancelled")
@@ -546,6 +660,13 @@ class MainWindow(QMainWindow):
     def _update_progress(self) -> None:
         """Enable Cancel now; redraw the progress bar within PROGRESS_MS."""
         self.cancel_button.setEnabled(bool(self.runner.live_keys()))
+        for key, panel in self.method_panels.items():
+            running = self.runner.is_live(f"tune:{key}")
+            if running == (panel.tune_button.text() != "Tune"):
+                continue
+            if not running and panel.tune_label.text() == "tuning…":
+                panel.show_tuned("tuning stopped")
+            panel.set_tuning(running)
         if not self._progress_timer.isActive():
             self._progress_timer.start()
 
@@ -556,7 +677,7 @@ class MainWindow(QMainWindow):
             self._fractions.clear()
             value, text = (100 if self.state.finished() else 0), "idle"
         else:
-            slots = [k for k in live if k.startswith("slot:")]
+            slots = [k for k in live if k.startswith(("slot:", "tune:"))]
             if slots:
                 frac = sum(self._fractions.get(k, 0.0) for k in slots) / len(slots)
                 value, text = int(round(100 * min(max(frac, 0.0), 1.0))), f"{len(slots)} running · %p%"
@@ -600,12 +721,210 @@ class MainWindow(QMainWindow):
         return changed
 
     def _cycle_color(self) -> None:
-        modes = list(COLOR_MODES)
+        modes = self.color_panel.modes()
         i = modes.index(self.color_panel.mode_key())
         self.color_panel.set_mode(modes[(i + 1) % len(modes)])
 
     def _schedule_render(self) -> None:
         self._render_timer.start()
+
+    # ================================================================== tuning
+    def tune_slot(self, key: str) -> None:
+        """Tune a slot's parameters in the background (press again to stop).
+
+        Runs :func:`denoise.tune.tune_steps` from the slot's preset on the tuning case
+        (the same clean mesh and noise, another seed), then sets the values found on
+        the sliders, shows them under the panel and reruns the slot.
+        """
+        job = f"tune:{key}"
+        if self.runner.is_live(job):
+            self.runner.cancel(job)
+            self.method_panels[key].show_tuned("tuning stopped")
+            self._update_progress()
+            return
+        st = self.state
+        if st.case is None or not st.case.has_truth:
+            self.show_error("tuning needs a clean mesh to measure Ef against"
+                            + ("; a real scan has none" if st.scan else "; nothing is loaded yet"))
+            return
+        slot = st.slot(key)
+        self._fractions[job] = 0.0
+        self.runner.start(job, tune_job, slot.method, slot.preset, st.case, int(self.tune_budget),
+                          priority=10)
+        self.method_panels[key].set_tuning(True)
+        self.status_label.setText(f"tuning {slot.title()} (at most {self.tune_budget} runs)…")
+        self._update_progress()
+
+    def _tune_done(self, key: str, result) -> None:
+        panel = self.method_panels[key]
+        panel.set_tuning(False)
+        panel.apply_values(result.params)
+        self.tuned_results[key] = result
+        panel.show_tuned("tuned: " + result.describe())
+        self.status_label.setText(result.describe())
+        self.table_model.set_label(key, self.state.slot(key).method, self.state.slot(key).preset)
+        if self.state.slot(key).enabled and self.state.case is not None:
+            self._start_slot(key, priority=50)
+        self.tuned.emit(key, result)
+
+    # ================================================================== sessions
+    def current_session(self):
+        """A :class:`denoise.session.Session` of what is shown (every parameter value)."""
+        from denoise.session import MethodSpec, Session
+
+        st = self.state
+        if st.mesh is None or st.mesh.path is None:
+            raise MeshError("no mesh file is open: nothing to save")
+        specs = [MethodSpec(s.method, s.preset, s.values()) for s in st.enabled_slots()]
+        session = Session.for_run(st.mesh.path, methods=specs,
+                                  noise_level=None if st.scan else st.noise.level,
+                                  noise_model=st.noise.model, seed=st.noise.seed)
+        session.results = [dict(r) for r in st.rows()] if st.finished() else []
+        return session
+
+    def save_session_to(self, path) -> Path:
+        """Write the current session as JSON (atomically; never onto the input mesh)."""
+        from denoise.session import save_session
+
+        return save_session(path, self.current_session(), protect=self._protect())
+
+    def load_session_from(self, path) -> None:
+        """Apply a session: noise, methods and parameters, then open its mesh and run.
+
+        Once every method has finished, the numbers are compared with the session's
+        stored rows (:func:`denoise.session.compare_results`); a difference is shown.
+        """
+        from denoise.session import load_session
+
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            s = load_session(path)
+        notes = [str(w.message) for w in caught]
+        ref = s.mesh
+        if ref.clean_path is not None:
+            raise MeshError(f"{path}: the viewer does not open a noisy mesh with a separate "
+                            "clean reference; use carpal-denoise run --session")
+        if len(s.meshes) > 1 or len(s.noise_levels) > 1 or len(s.seeds) > 1:
+            notes.append("a benchmark session: its first mesh, level and seed are shown")
+        keys = []
+        for spec in s.methods:
+            key = "noisy" if spec.name == "none" else f"{spec.name}:{spec.preset}"
+            slot = self._ensure_panel(key)
+            slot.overrides = {}
+            for name, value in spec.params.items():
+                slot.set_value(name, value)
+            keys.append(key)
+        for slot in self.state.slots:
+            slot.enabled = slot.key in keys or slot.key == "noisy"
+            panel = self.method_panels[slot.key]
+            panel.blockSignals(True)
+            panel.setChecked(slot.enabled)
+            panel.blockSignals(False)
+            panel.refresh()
+            panel.show_tuned("")
+        scan = s.noise_level is None
+        if not scan:
+            self.noise_panel.set_noise(NoiseSettings(s.noise_level, s.noise_model, s.seed))
+        self._session_check = list(s.results) or None
+        self.open_mesh(ref.path, scan=scan)
+        if notes:
+            self.status_label.setText("; ".join(notes))
+
+    def _check_session(self) -> None:
+        if self._session_check is None:
+            return
+        from denoise.session import compare_results
+
+        stored, self._session_check = self._session_check, None
+        matched, diffs = compare_results(stored, self.state.rows())
+        self.session_checked.emit(matched, diffs)
+        if diffs:
+            self.show_error(f"the session did not reproduce {len(diffs)} value(s)\n"
+                            + "\n".join(diffs[:40]))
+        else:
+            self.status_label.setText(f"session reproduced: {matched} of {len(stored)} stored "
+                                      "rows give the same numbers")
+
+    def save_session_dialog(self) -> None:
+        path, _ = QFileDialog.getSaveFileName(self, "Save session", "session.json", "JSON (*.json)")
+        if path:
+            self._guarded(self.save_session_to, path)
+
+    def load_session_dialog(self) -> None:
+        path, _ = QFileDialog.getOpenFileName(self, "Load session", "", "JSON (*.json)")
+        if path:
+            try:
+                self.load_session_from(path)
+            except (MeshError, OSError) as exc:
+                self.show_error(str(exc))
+
+    # ================================================================== figures
+    def figure_results(self) -> dict:
+        """Finished method results shown now, by view title (the figures' labels)."""
+        st = self.state
+        return {st.slot(s.key).title(): r.result.U for s in st.enabled_slots()
+                if s.method != "none" and (r := st.results.get(s.key)) is not None}
+
+    def make_figures(self, folder, *, laplacian: bool = True) -> None:
+        """Write the paper's figures of the results shown into ``folder``.
+
+        The numerics (Laplacian, eigenvectors, inset region) run in a worker; the
+        drawing (:mod:`denoise.figures`, matplotlib and an off-screen VTK window) runs
+        on the GUI thread afterwards, the only thread that touches VTK.
+        :attr:`figures_written` reports the files.
+        """
+        st = self.state
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise MeshError(f"{folder}: not a folder")
+        if st.case is None:
+            raise MeshError("nothing to draw yet: no mesh is loaded")
+        results = self.figure_results()
+        if not results:
+            raise MeshError("no finished method result to draw yet")
+        from denoise import figures
+
+        self._figures_dir = folder
+        self._figure_inputs = (st.case, results, laplacian)
+        self.status_label.setText("figures: computing the Laplacian and the inset…")
+        self.runner.start("figures", figure_numerics_job, st.case, results, laplacian,
+                          tuple(figures.EIGENVECTORS), priority=5)
+        self._update_progress()
+
+    def _draw_figures(self, numerics: dict) -> None:
+        from denoise import figures
+
+        case, results, laplacian = self._figure_inputs
+        out, model = self._figures_dir, case.model
+        base = case.clean if case.has_truth else case.noisy
+        self.setCursor(Qt.CursorShape.WaitCursor)
+        try:
+            written = {}
+            if laplacian:
+                written["fig1"] = figures.figure_sparsity(
+                    numerics["L"], out / f"fig1_laplacian_sparsity_{model}.png",
+                    title=f"{model}: L = I - W of ours (paper preset)")
+                written["fig3"] = figures.figure_eigenvectors(
+                    base, case.F, numerics["vectors"], numerics["active"],
+                    out / f"fig3_eigenvectors_{model}.png", which=figures.EIGENVECTORS,
+                    title=f"{model}: eigenvectors of L (ours, paper)")
+            written.update(figures.make_figures(case, out, results=results,
+                                                inset=numerics["inset"], laplacian=False))
+        except (MeshError, OSError) as exc:
+            self.show_error(f"figures: {exc}")
+            return
+        finally:
+            self.unsetCursor()
+        self.status_label.setText(f"wrote {len(written)} figures into {out}")
+        self.figures_written.emit(written)
+
+    def figures_dialog(self, laplacian: bool = True) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Write the figures into")
+        if folder:
+            try:
+                self.make_figures(folder, laplacian=laplacian)
+            except (MeshError, OSError) as exc:
+                self.show_error(str(exc))
 
     # ================================================================== exports
     def _protect(self) -> list:

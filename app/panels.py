@@ -32,7 +32,7 @@ from superqt import QDoubleSlider, QLabeledDoubleSlider, QLabeledSlider
 from denoise.noise import NOISE_MODELS
 from denoise.registry import Param
 
-from .state import COLOR_MODES, COLORMAPS, NOISE_MAX, NoiseSettings, Slot
+from .state import COLOR_MODES, COLORMAPS, NOISE_MAX, TRUTH_MODES, NoiseSettings, Slot
 
 __all__ = ["ColorPanel", "MethodPanel", "NoisePanel", "ParamEditor", "ReportPanel", "make_editor"]
 
@@ -235,10 +235,13 @@ class MethodPanel(QGroupBox):
     edited(key)
         A parameter or the preset changed (the slot is already updated).
     toggled_slot(key, enabled)
+    tune_requested(key)
+        The *Tune* button was pressed (:func:`denoise.tune.tune_steps` from the preset).
     """
 
     edited = Signal(str)
     toggled_slot = Signal(str, bool)
+    tune_requested = Signal(str)
 
     def __init__(self, slot: Slot, parent: QWidget | None = None):
         super().__init__(parent)
@@ -260,13 +263,20 @@ class MethodPanel(QGroupBox):
         self.reset_button = QPushButton("Reset", self)
         self.reset_button.setToolTip("back to the preset's values")
         self.reset_button.clicked.connect(self._reset)
+        self.tune_button = QPushButton("Tune", self)
+        self.tune_button.setToolTip(
+            "search the registry ranges for the lowest Ef on a tuning noise seed distinct "
+            "from the one shown (denoise.tune), then apply the values found")
+        self.tune_button.clicked.connect(lambda: self.tune_requested.emit(self.slot.key))
         top.addWidget(self.preset, 1)
         top.addWidget(self.reset_button)
+        top.addWidget(self.tune_button)
         if spec.params or len(spec.presets) > 1:
             form.addRow("preset", top)
         else:  # nothing to set (the noisy input): no preset row
             self.preset.hide()
             self.reset_button.hide()
+            self.tune_button.hide()
         self.editors: dict[str, ParamEditor] = {}
         for p in spec.params:
             ed = make_editor(p, self)
@@ -275,6 +285,28 @@ class MethodPanel(QGroupBox):
             label.setToolTip(ed.toolTip())
             form.addRow(label, ed)
             self.editors[p.name] = ed
+        self.tune_label = QLabel("", self)
+        self.tune_label.setWordWrap(True)
+        self.tune_label.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.tune_label.hide()
+        form.addRow(self.tune_label)
+        self.refresh()
+
+    def set_tuning(self, running: bool) -> None:
+        """Show that a search runs (the button cancels it then)."""
+        self.tune_button.setText("Stop tuning" if running else "Tune")
+        if running:
+            self.show_tuned("tuning…")
+
+    def show_tuned(self, text: str) -> None:
+        """Show what the last search found (empty: hide the line)."""
+        self.tune_label.setText(text)
+        self.tune_label.setVisible(bool(text))
+
+    def apply_values(self, values: dict) -> None:
+        """Set parameters (a tuned set) on the slot and the editors, without emitting."""
+        for name, v in values.items():
+            self.slot.set_value(name, v)
         self.refresh()
 
     def refresh(self) -> None:
@@ -365,8 +397,8 @@ class ColorPanel(QGroupBox):
         super().__init__("Colouring", parent)
         form = QFormLayout(self)
         self.mode = QComboBox(self)
-        for key, label in COLOR_MODES.items():
-            self.mode.addItem(label or "shaded", key)
+        for key in TRUTH_MODES:
+            self.mode.addItem(COLOR_MODES[key] or "shaded", key)
         self.mode.currentIndexChanged.connect(self.changed)
         form.addRow("colour", self.mode)
         self.cmap = QComboBox(self)
@@ -400,7 +432,31 @@ class ColorPanel(QGroupBox):
         return self.mode.currentData()
 
     def set_mode(self, key: str) -> None:
-        self.mode.setCurrentIndex(list(COLOR_MODES).index(key))
+        i = self.mode.findData(key)
+        if i >= 0:
+            self.mode.setCurrentIndex(i)
+
+    def modes(self) -> list[str]:
+        """The colourings offered now."""
+        return [self.mode.itemData(i) for i in range(self.mode.count())]
+
+    def set_modes(self, keys) -> None:
+        """Offer only ``keys`` of :data:`COLOR_MODES` (a real scan has no error colouring).
+
+        The current colouring is kept when offered, else the first non-shaded one.
+        """
+        keys = list(keys)
+        if keys == self.modes():
+            return
+        current = self.mode_key()
+        self.mode.blockSignals(True)
+        self.mode.clear()
+        for key in keys:
+            self.mode.addItem(COLOR_MODES[key] or "shaded", key)
+        pick = current if current in keys else next((k for k in keys if k != "shaded"), keys[0])
+        self.mode.setCurrentIndex(keys.index(pick))
+        self.mode.blockSignals(False)
+        self.changed.emit()
 
     def user_clim(self) -> tuple[float, float] | None:
         if self.auto.isChecked():

@@ -36,6 +36,7 @@ __all__ = [
     "grid_shape",
     "load_mesh_data",
     "make_case",
+    "make_scan_case",
     "measure",
     "parse_method_spec",
     "preview",
@@ -46,7 +47,13 @@ COLOR_MODES = {
     "shaded": None,
     "angle": "angle error (deg)",
     "distance": "distance to clean",
+    "displacement": "displacement from the input (no ground truth)",
 }
+#: Colourings available with a clean mesh, and for a real scan (no ground truth).
+TRUTH_MODES = ("shaded", "angle", "distance")
+SCAN_MODES = ("shaded", "displacement")
+#: Largest automatic range of the angle colouring: beyond 90 degrees a face is flipped.
+ANGLE_CAP = 90.0
 #: Perceptually uniform colormaps offered for the error colouring.
 COLORMAPS = ("viridis", "cividis", "magma", "inferno", "plasma")
 #: Noise levels are multiples of the mean edge length in ``[0, NOISE_MAX]``.
@@ -148,6 +155,14 @@ def make_case(mesh: MeshData, noise: NoiseSettings) -> Case:
                       topology=mesh.topology)
     return Case(mesh.model, mesh.F, noisy, mesh.V, noise.model, float(noise.level),
                 int(noise.seed), mesh.topology)
+
+
+def make_scan_case(mesh: MeshData) -> Case:
+    """A real scan: the mesh is the methods' input and there is no ground truth.
+
+    Same case as :func:`denoise.pipeline.make_case` without ``noise`` and ``clean``.
+    """
+    return Case(mesh.model, mesh.F, mesh.V, None, None, None, None, mesh.topology)
 
 
 @dataclass
@@ -265,9 +280,11 @@ class SlotResult:
     result : Result
         The method's result (``U``, parameters, timing).
     angle : numpy.ndarray (m,)
-        Per-face normal angle error against the clean mesh, degrees.
+        Per-face normal angle error against the clean mesh, degrees (NaN for a real
+        scan, which has no clean mesh).
     distance : numpy.ndarray (n,)
-        Per-vertex distance to the clean position, mesh units.
+        Per-vertex distance to the clean position, mesh units; for a real scan the
+        displacement from the input instead (not an error).
     """
 
     key: str
@@ -289,7 +306,15 @@ class SlotResult:
 
 
 def preview(key: str, case: Case, result: Result) -> SlotResult:
-    """The per-element errors of a result, enough to draw it (no CSV row yet)."""
+    """The per-element errors of a result, enough to draw it (no CSV row yet).
+
+    Without ground truth (a real scan) the angles are NaN and ``distance`` is the
+    displacement of each vertex from the input.
+    """
+    if not case.has_truth:
+        angle = np.full(len(case.F), np.nan)
+        distance = vertex_distance(case.noisy, result.U)
+        return SlotResult(key, None, result, angle, distance)
     angle = face_angle_error(case.clean, result.U, case.F)
     distance = vertex_distance(case.clean, result.U)
     return SlotResult(key, None, result, angle, distance)
@@ -329,6 +354,7 @@ class ViewerState:
         self.color_mode = "angle"
         self.cmap = COLORMAPS[0]
         self.clim: tuple[float, float] | None = None  # None: automatic
+        self.scan = False  # a real scan: no clean mesh, no injected noise
 
     # ------------------------------------------------------------- queries
     def slot(self, key: str) -> Slot:
@@ -352,8 +378,13 @@ class ViewerState:
         return [s for s in self.slots if s.enabled]
 
     def view_keys(self) -> list[str]:
-        """Views in grid order: the clean mesh, then every enabled slot."""
-        return ["clean"] + [s.key for s in self.enabled_slots()]
+        """Views in grid order: the clean mesh, then every enabled slot.
+
+        For a real scan the first view (key ``"clean"``) shows the input, and the noisy
+        slot (the input again) has a table row but no view.
+        """
+        return ["clean"] + [s.key for s in self.enabled_slots()
+                            if not (self.scan and s.key == "noisy")]
 
     def finished(self) -> bool:
         """Every enabled slot has a measured result for the current case."""
@@ -374,6 +405,9 @@ class ViewerState:
                 return None
             size = len(self.mesh.F) if self.color_mode == "angle" else len(self.mesh.V)
             return np.zeros(size)
+        if self.color_mode == "displacement":
+            res = self.results.get(key)
+            return None if res is None else res.distance
         res = self.results.get(key)
         if res is None:
             return None
@@ -382,8 +416,10 @@ class ViewerState:
     def auto_clim(self) -> tuple[float, float]:
         """One range for all views: 0 to the median of the method views' 95th percentiles.
 
-        The median keeps one method that barely denoises from stretching the range for
-        all; the noisy input is left out once a method has finished, so it saturates.
+        The median keeps one method that barely denoises (or breaks) from stretching the
+        range for all; the noisy input is left out once a method has finished, so it
+        saturates.  Angle errors are capped at :data:`ANGLE_CAP` (90 degrees: a face
+        beyond is flipped), so a few wild faces cannot push the range to 145 degrees.
         """
         keys = [k for k in self.view_keys() if k not in ("clean", "noisy") and k in self.results]
         if not keys:
@@ -392,8 +428,12 @@ class ViewerState:
         for key in keys:
             s = self.scalars(key)
             if s is not None and len(s):
-                tops.append(float(np.percentile(s, 95)))
+                s = s[np.isfinite(s)]
+                if len(s):
+                    tops.append(float(np.percentile(s, 95)))
         top = float(np.median(tops)) if tops else 0.0
+        if self.color_mode == "angle":
+            top = min(top, ANGLE_CAP)
         if not top > 0:
             top = 1.0
         return 0.0, top
@@ -405,18 +445,27 @@ class ViewerState:
     def view_title(self, key: str) -> str:
         """Title of a view: method, preset and Eo when known."""
         if key == "clean":
+            if self.scan:
+                name = "" if self.mesh is None else f" · {self.mesh.model}"
+                return f"input scan{name} (no ground truth)"
             return "clean" if self.mesh is None else f"clean · {self.mesh.model}"
         slot = self.slot(key)
         res = self.results.get(key)
         if res is None:
             return f"{slot.title()} · running"
+        if self.scan:
+            if res.row is not None:
+                return f"{slot.title()} · Q {float(res.row['Q']):.4f}"
+            return slot.title()
         if math.isnan(res.Eo):
             return slot.title()
         return f"{slot.title()} · Eo {res.Eo:.2f}°"
 
     # ------------------------------------------------------------- edits
-    def set_mesh(self, mesh: MeshData) -> None:
+    def set_mesh(self, mesh: MeshData, *, scan: bool = False) -> None:
+        """Show ``mesh``: clean (noise is injected) or, with ``scan``, a real noisy scan."""
         self.mesh = mesh
+        self.scan = bool(scan)
         self.case = None
         self.results.clear()
 

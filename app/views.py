@@ -29,6 +29,9 @@ STANDARD_VIEWS = {
     "-Z": ((0, 0, -1), (0, 1, 0)),
 }
 TITLE_PT = 13
+#: Height of the strip under the views that holds the shared scalar bar (fraction of
+#: the window), so the bar never covers a mesh.
+BAR_STRIP = 0.075
 #: Redraw only the changed views after a parameter change (about 1/n of a full frame).
 PARTIAL_RENDER = True
 FIT_ZOOM = 1.0  # VTK fits the bounding sphere; more would crop long bones
@@ -91,6 +94,7 @@ class ComparisonGrid(QWidget):
         self.lut = pv.LookupTable(cmap=self._cmap)
         self.lut.scalar_range = (0.0, 1.0)
         self.scalar_bar = None
+        self.bar_renderer = None
         self.mode = "shaded"
         self.wireframe = False
         self.parallel = False
@@ -111,6 +115,9 @@ class ComparisonGrid(QWidget):
             self._placeholder = None
         if self.plotter is not None:
             camera = self.plotter.renderers[0].camera.copy()
+            if self.bar_renderer is not None:
+                self.plotter.ren_win.RemoveRenderer(self.bar_renderer)
+                self.bar_renderer = None
             self._layout.removeWidget(self.plotter)
             self.plotter.close()
             self.plotter.setParent(None)
@@ -161,14 +168,7 @@ class ComparisonGrid(QWidget):
             self.titles[key] = _title_actor(titles.get(key, key))
             p.renderer.AddViewProp(self.titles[key])
         p.subplot(0, 0)
-        self.scalar_bar = p.add_scalar_bar(
-            title=" ", mapper=self.actors[keys[0]].mapper, n_labels=5, fmt="%.3g",
-            vertical=False, position_x=0.15, position_y=0.02, width=0.7, height=0.14,
-            title_font_size=12, label_font_size=11, color="white",
-        )
-        for tp in (self.scalar_bar.GetTitleTextProperty(), self.scalar_bar.GetLabelTextProperty()):
-            tp.ShadowOn()
-        self.scalar_bar.SetTextPositionToSucceedScalarBar()  # labels below, title above
+        self._add_bar_strip(self.actors[keys[0]].mapper)
         p.link_views()
         if same_mesh and self._saved_camera is not None:
             p.renderers[0].camera = self._saved_camera
@@ -180,8 +180,53 @@ class ComparisonGrid(QWidget):
         self._apply_style()
         self.apply_coloring(self.mode, self.lut.scalar_range, None, "")
 
+    def _add_bar_strip(self, mapper) -> None:
+        """Shrink the views to make room for a strip along the bottom with the scalar bar.
+
+        The strip is a renderer of its own (not interactive), so the bar never covers a
+        mesh and screenshots include it.
+        """
+        from vtkmodules.vtkRenderingAnnotation import vtkScalarBarActor
+        from vtkmodules.vtkRenderingCore import vtkRenderer
+
+        p = self.plotter
+        for r in p.renderers:
+            x0, y0, x1, y1 = r.GetViewport()
+            r.SetViewport(x0, BAR_STRIP + y0 * (1 - BAR_STRIP), x1, BAR_STRIP + y1 * (1 - BAR_STRIP))
+        strip = vtkRenderer()
+        strip.SetViewport(0.0, 0.0, 1.0, BAR_STRIP)
+        strip.SetBackground(*pv.Color(BACKGROUND).float_rgb)
+        strip.InteractiveOff()  # mouse events go to the views
+        bar = vtkScalarBarActor()
+        bar.SetLookupTable(mapper.GetLookupTable())
+        bar.SetOrientationToHorizontal()
+        bar.SetNumberOfLabels(5)
+        bar.SetLabelFormat("%.3g")
+        bar.UnconstrainedFontSizeOn()
+        bar.SetTextPositionToPrecedeScalarBar()  # title and labels above the bar
+        pos = bar.GetPositionCoordinate()
+        pos.SetCoordinateSystemToNormalizedViewport()
+        pos.SetValue(0.25, 0.08)
+        bar.SetWidth(0.5)
+        bar.SetHeight(0.88)
+        bar.SetBarRatio(0.3)
+        for tp, size in ((bar.GetTitleTextProperty(), 12), (bar.GetLabelTextProperty(), 11)):
+            tp.SetColor(1.0, 1.0, 1.0)
+            tp.SetFontSize(size)
+            tp.ShadowOn()
+            tp.BoldOff()
+            tp.ItalicOff()
+        strip.AddViewProp(bar)
+        p.ren_win.AddRenderer(strip)
+        self.bar_renderer = strip
+        self.scalar_bar = bar
+
+    def bar_box(self, height: int, width: int) -> tuple[slice, slice]:
+        """Pixel rows and columns of the scalar-bar strip in an image of the given size."""
+        return slice(int(round(height * (1 - BAR_STRIP))), height), slice(0, width)
+
     def _aspect(self) -> float:
-        w, h = max(self.width(), 1), max(self.height(), 1)
+        w, h = max(self.width(), 1), max(self.height(), 1) * (1 - BAR_STRIP)
         return w / h if w > 10 and h > 10 else 16 / 9
 
     # ---------------------------------------------------------------- content
@@ -214,7 +259,7 @@ class ComparisonGrid(QWidget):
             if mode == "angle":
                 m.SetScalarModeToUseCellFieldData()
                 m.SelectColorArray(ANGLE)
-            elif mode == "distance":
+            elif mode in ("distance", "displacement"):
                 m.SetScalarModeToUsePointFieldData()
                 m.SelectColorArray(DISTANCE)
         if self.scalar_bar is not None:
@@ -363,6 +408,9 @@ class ComparisonGrid(QWidget):
         """
         if self.plotter is not None:
             self.plotter.hide()
+            if self.bar_renderer is not None:
+                self.plotter.ren_win.RemoveRenderer(self.bar_renderer)
+                self.bar_renderer = None
             self.plotter.close()
         self.meshes.clear()
         self.actors.clear()

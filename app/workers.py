@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import contextlib
 import inspect
+import time
 import traceback
 from collections.abc import Callable, Generator
 
@@ -32,7 +33,7 @@ from .state import (
     preview,
 )
 
-__all__ = ["JobRunner", "load_job", "noise_job", "slot_job"]
+__all__ = ["JobRunner", "figure_numerics_job", "load_job", "noise_job", "slot_job", "tune_job"]
 
 
 def load_job(path) -> MeshData:
@@ -69,6 +70,40 @@ def slot_job(
     draft = preview(key, case, result)
     yield draft
     return measure(key, case, result, draft)
+
+
+def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
+    """Search a method's parameters on a tuning case (:func:`denoise.tune.tune_steps`).
+
+    Yields the search's :class:`Progress` between evaluations and returns its
+    :class:`~denoise.tune.TuneResult`.  Closing this generator closes the search,
+    which closes the running method at its next step.
+    """
+    from denoise.tune import tune_steps
+
+    gen = tune_steps(method, case, preset=preset, budget=budget)
+    try:
+        return (yield from gen)
+    finally:
+        gen.close()
+
+
+def figure_numerics_job(case: Case, results: dict, laplacian: bool, which) -> dict:
+    """The numerics of the figures (no drawing): Laplacian, eigenvectors, inset region.
+
+    Returns a dict with ``L``, ``active``, ``vectors`` (when ``laplacian``) and
+    ``inset`` (centre, radius), computed with :mod:`denoise.figures`' public functions.
+    """
+    from denoise import figures
+
+    base = case.clean if case.has_truth else case.noisy
+    out: dict = {}
+    if laplacian:
+        L, active = figures.normalized_laplacian(base, case.F, topology=case.topology)
+        _, vectors = figures.laplacian_eigenvectors(L, max(which))
+        out.update(L=L, active=active, vectors=vectors)
+    out["inset"] = figures.choose_inset(base, case.F, results)
+    return out
 
 
 def _message(exc: BaseException) -> str:
@@ -113,6 +148,7 @@ class JobRunner(QObject):
     returned = Signal(str, object)  # key, return value
     failed = Signal(str, str)  # key, message
     idle = Signal()  # no live job is left
+    worker_finished = Signal(str, float)  # key, time.perf_counter() on the GUI thread
 
     def __init__(self, parent: QObject | None = None, *, threads: int | None = None):
         super().__init__(parent)
@@ -219,6 +255,7 @@ class _Relay(QObject):
 
     @QtSlot()
     def on_finished(self) -> None:
+        self.runner.worker_finished.emit(self.key, time.perf_counter())
         self.runner._workers.discard(self.worker)
         self.worker = None
         self.deleteLater()

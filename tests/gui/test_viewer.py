@@ -202,17 +202,21 @@ def test_screenshot_pixels(qtbot, tmp_path, sphere_path):
         for b in keys[i + 1:]:
             diff = np.abs(crops[a][:h, :w].astype(int) - crops[b][:h, :w].astype(int)).mean()
             assert diff > 0.5, (a, b)  # views differ
-    # the colour bar (drawn in the clean view) shows viridis' yellow top; the clean
-    # mesh itself has zero error and is all dark purple
-    clean = crops["clean"]
-    yellow = (clean[..., 0] > 200) & (clean[..., 1] > 190) & (clean[..., 2] < 110)
-    assert yellow.sum() > 30
+    # the colour bar has a strip of its own under the views and shows viridis' yellow
+    # top; the clean mesh itself has zero error and is all dark purple
+    def yellow(im):
+        return (im[..., 0] > 200) & (im[..., 1] > 190) & (im[..., 2] < 110)
+
+    bar_rows, bar_cols = win.grid.bar_box(*img.shape[:2])
+    assert yellow(img[bar_rows, bar_cols]).sum() > 30
+    assert yellow(crops["clean"]).sum() < 5  # the bar does not cover the clean view
+    assert all(r.stop <= bar_rows.start + 1 for r, _ in boxes.values())
     # shaded: no scalar bar
     win.color_panel.set_mode("shaded")
     img2 = win.grid.screenshot(None)
+    rows2, cols2 = win.grid.bar_box(*img2.shape[:2])
+    assert yellow(img2[rows2, cols2]).sum() < 5
     rows, cols = win.grid.viewport_boxes(*img2.shape[:2])["clean"]
-    c2 = img2[rows, cols]
-    assert ((c2[..., 0] > 200) & (c2[..., 1] > 190) & (c2[..., 2] < 110)).sum() < 5
     # one view at twice the resolution, transparent background
     one = win.export_screenshot(tmp_path / "one.png", keys[1], scale=2, transparent=True)
     im1 = np.asarray(Image.open(one))

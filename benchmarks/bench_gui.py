@@ -7,12 +7,21 @@
    (the default bone), with only ``ours`` enabled.  The method's own seconds are
    reported beside it, so GUI overhead and solver time can be told apart.
 
+3. Cancel latency (``--cancel``): for every registered method on the default bone, the
+   time from *Cancel* to the worker's ``finished`` signal, cancelling at a quarter, a
+   half and three quarters of the method's run; beside it the longest gap between two
+   yields of the method's generator (a thread can only stop at a yield).  Target 0.5 s.
+4. Large mesh (``--large``): load time of ``MC3_loop2_618k.ply`` (618k vertices, 1.24M
+   faces) in the viewer with only the clean and noisy views, and frame times (median of
+   N camera moves + render).  Skipped when the file is absent.
+
 Needs an X display (run under ``xvfb-run`` or set ``DISPLAY``).  Timings on a shared
 machine are noisy: the medians are the numbers to quote.
 
 Usage::
 
     python benchmarks/bench_gui.py [--launches 5] [--changes 10] [--mesh PATH]
+    python benchmarks/bench_gui.py --only cancel,large [--frames 20]
 """
 
 from __future__ import annotations
@@ -30,6 +39,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH_TARGET_S = 3.0
 REDRAW_TARGET_MS = 150.0
+CANCEL_TARGET_S = 0.5
+LARGE_MESH = Path("/work/shared/data/large/MC3_loop2_618k.ply")
 
 
 def bench_launch(n: int, mesh: str | None) -> tuple[list[float], list[float]]:
@@ -52,6 +63,140 @@ def bench_launch(n: int, mesh: str | None) -> tuple[list[float], list[float]]:
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
     return wall, cpu
+
+
+def _app():
+    from PySide6.QtWidgets import QApplication
+
+    return QApplication.instance() or QApplication([])
+
+
+def _wait(signal, timeout_ms=120000, check=None):
+    """Run the event loop until ``signal`` fires (with ``check(*args)`` true)."""
+    from PySide6.QtCore import QEventLoop, QTimer
+
+    loop = QEventLoop()
+    got = []
+
+    def on(*args):
+        if check is None or check(*args):
+            got.append(args)
+            loop.quit()
+
+    signal.connect(on)
+    QTimer.singleShot(timeout_ms, loop.quit)
+    loop.exec()
+    signal.disconnect(on)
+    if not got:
+        raise TimeoutError(f"no {signal} within {timeout_ms} ms")
+    return got[0]
+
+
+def _sleep_events(seconds: float) -> None:
+    from PySide6.QtCore import QEventLoop, QTimer
+
+    loop = QEventLoop()
+    QTimer.singleShot(max(0, int(1000 * seconds)), loop.quit)
+    loop.exec()
+
+
+def max_yield_gap(name: str, case) -> tuple[float, float]:
+    """Seconds of the longest gap between two yields of ``name``'s generator, and the run."""
+    from denoise.registry import get_method
+
+    gen = get_method(name).steps(case.noisy, case.F, topology=case.topology)
+    t0 = last = time.perf_counter()
+    gap = 0.0
+    try:
+        while True:
+            next(gen)
+            now = time.perf_counter()
+            gap, last = max(gap, now - last), now
+    except StopIteration:
+        now = time.perf_counter()
+        gap = max(gap, now - last)
+    return gap, now - t0
+
+
+def bench_cancel(fractions=(0.25, 0.5, 0.75)) -> list[dict]:
+    """Cancel -> worker finished, per registered method on the default bone."""
+    from PySide6.QtCore import QSettings
+
+    from app.main_window import MainWindow, ViewerOptions
+    from app.state import make_case
+    from denoise.registry import all_methods
+
+    _app()
+    names = [m.name for m in all_methods() if m.name != "none"]
+    settings = QSettings(str(Path("/tmp") / "carpal-bench-gui.ini"), QSettings.Format.IniFormat)
+    win = MainWindow(ViewerOptions(methods=",".join(f"{n}:default" for n in names),
+                                   size=(1400, 900)), settings=settings)
+    win.show()
+    _wait(win.all_finished, 600000)
+    case = make_case(win.state.mesh, win.state.noise)
+    out = []
+    for name in names:
+        key = f"{name}:default"
+        job = f"slot:{key}"
+        gap, run = max_yield_gap(name, case)
+        lat, notes = [], []
+        for frac in fractions:
+            win._start_slot(key)
+            _sleep_events(max(0.03, frac * run))
+            if not win.runner.is_live(job):
+                notes.append(f"finished before the cancel at {frac:.0%}")
+                continue
+            t0 = time.perf_counter()
+            win.cancel()
+            try:
+                _, t = _wait(win.runner.worker_finished, 60000,
+                             check=lambda k, _t, j=job: k == j)
+            except TimeoutError:
+                notes.append(f"no finished signal within 60 s of the cancel at {frac:.0%}")
+                continue
+            lat.append(t - t0)
+        out.append({"method": name, "run_s": run, "max_gap_s": gap, "latencies_s": lat,
+                    "notes": notes})
+        print(f"  {name:20s} run {run:6.2f} s  max yield gap {gap:6.3f} s  cancel->finished "
+              + (", ".join(f"{x:.3f}" for x in lat) or "-") + " s"
+              + (f"  ({'; '.join(notes)})" if notes else ""), flush=True)
+    win.close()
+    return out
+
+
+def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
+    """Load time and frame times of the 618k-vertex mesh, clean and noisy views only."""
+    from PySide6.QtCore import QSettings
+
+    from app.main_window import MainWindow, ViewerOptions
+
+    if not path.is_file():
+        print(f"large mesh: {path} absent, skipped")
+        return None
+    _app()
+    settings = QSettings(str(Path("/tmp") / "carpal-bench-gui.ini"), QSettings.Format.IniFormat)
+    win = MainWindow(ViewerOptions(methods="none", size=(1400, 900)), settings=settings, start=False)
+    win.show()
+    _sleep_events(0.2)
+    marks = {}
+    win.first_frame.connect(lambda: marks.setdefault("frame", time.perf_counter()))
+    t0 = time.perf_counter()
+    win.open_mesh(path)
+    _wait(win.mesh_loaded, 600000)
+    t_loaded = time.perf_counter()
+    _wait(win.all_finished, 600000)
+    t_done = time.perf_counter()
+    cam = win.grid.plotter.renderers[0].camera
+    times = []
+    for _ in range(frames):
+        t = time.perf_counter()
+        cam.Azimuth(5.0)
+        win.grid.render()
+        times.append(1000 * (time.perf_counter() - t))
+    rep = win.state.mesh.report
+    win.close()
+    return {"vertices": rep.vertices, "faces": rep.faces, "load_s": t_loaded - t0,
+            "noisy_shown_s": t_done - t0, "frame_ms": times}
 
 
 def bench_redraw(n: int, mesh: str | None):
@@ -118,10 +263,34 @@ def main(argv=None) -> int:
     ap.add_argument("--changes", type=int, default=10)
     ap.add_argument("--mesh", help="mesh for both parts (default: the embedded bone)")
     ap.add_argument("--json", help="also write the numbers as JSON here")
+    ap.add_argument("--only", default="launch,redraw,cancel,large",
+                    help="comma list of parts: launch, redraw, cancel, large (default: all)")
+    ap.add_argument("--frames", type=int, default=20, help="camera moves on the large mesh")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
+    parts = {p.strip() for p in args.only.split(",")}
+    numbers: dict = {}
 
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    if "cancel" in parts:
+        print(f"cancel latency (target <= {CANCEL_TARGET_S} s):")
+        numbers["cancel"] = rows = bench_cancel()
+        slow = [r for r in rows if r["latencies_s"] and max(r["latencies_s"]) > CANCEL_TARGET_S]
+        print("  over the target: " + (", ".join(
+            f"{r['method']} ({max(r['latencies_s']):.2f} s)" for r in slow) or "none"))
+    if "large" in parts:
+        big = bench_large(args.frames)
+        if big is not None:
+            numbers["large"] = big
+            ft = big["frame_ms"]
+            print(f"large mesh ({big['vertices']} vertices, {big['faces']} faces): loaded in "
+                  f"{big['load_s']:.2f} s, noisy view and its row after {big['noisy_shown_s']:.2f} s; "
+                  f"frame (camera move + render of 2 views) median {statistics.median(ft):.0f} ms "
+                  f"over {len(ft)} (min {min(ft):.0f}, max {max(ft):.0f})")
+    if "launch" not in parts and "redraw" not in parts:
+        if args.json:
+            Path(args.json).write_text(json.dumps(numbers, indent=1))
+        return 0
     launch, cpu = bench_launch(args.launches, args.mesh)
     med_launch = statistics.median(launch)
     print(f"launch to first frame: median {med_launch:.2f} s wall over {len(launch)} "

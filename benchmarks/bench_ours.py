@@ -54,8 +54,7 @@ def child(path: str, repeats: int, level: float) -> dict:
     N = add_noise(V, F, level, seed=0)
     t0 = time.perf_counter()
     topo = Topology(F, len(V))
-    solver = OursSolver(topology=topo)
-    _ = topo.valence
+    solver = OursSolver(topology=topo).prepare()  # graph, CSR pattern, RCM order
     precompute = time.perf_counter() - t0
     first, mean, total, first_cpu, mean_cpu = [], [], [], [], []
     records = None

@@ -136,43 +136,52 @@ def knight_ruiz(
     rold = rout
     it = 0
     vsafe = np.where(live, v, 1.0)
+    # work buffers of the inner CG, reused across its iterations (no allocations there)
+    y, ynew = np.empty(n), np.empty(n)
+    Z, p, tmp, ap = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     while res > tol and it < maxiter:
         it += 1
-        y = np.ones(n)
+        y.fill(1.0)
+        inv_v = np.divide(1.0, vsafe)  # Jacobi preconditioner of the inner system
         innertol = max(eta**2 * rout, (0.5 * tol) ** 2)
         rho = rout
         k = 0
-        p = None
-        Z = None
         rho_old = 1.0
         while rho > innertol:
             k += 1
             if k == 1:
-                Z = rk / vsafe
-                p = Z.copy()
+                np.multiply(rk, inv_v, out=Z)
+                p[:] = Z
                 rho = _dot(rk, Z)
             else:
-                p = Z + (rho / rho_old) * p
-            w = x * np.asarray(K @ (x * p)).reshape(-1) + v * p
+                p *= rho / rho_old
+                p += Z
+            # w = (X K X + diag(v)) p
+            np.multiply(x, p, out=tmp)
+            w = np.asarray(K @ tmp).reshape(-1)
+            w *= x
+            np.multiply(v, p, out=tmp)
+            w += tmp
             matvecs += 1
             pw = _dot(p, w)
             if not pw > 0:
                 break
             a = rho / pw
-            ap = a * p
-            ynew = y + ap
+            np.multiply(p, a, out=ap)
+            np.add(y, ap, out=ynew)
             if ynew.min() <= delta:
                 neg = ap < 0
-                y = y + min(1.0, float(((delta - y[neg]) / ap[neg]).min())) * ap
+                y += min(1.0, float(((delta - y[neg]) / ap[neg]).min())) * ap
                 break
             if ynew.max() >= Delta:
                 big = ynew > Delta
-                y = y + min(1.0, float(((Delta - y[big]) / ap[big]).min())) * ap
+                y += min(1.0, float(((Delta - y[big]) / ap[big]).min())) * ap
                 break
-            y = ynew
-            rk = rk - a * w
+            y, ynew = ynew, y
+            w *= a
+            rk -= w
             rho_old = rho
-            Z = rk / vsafe
+            np.multiply(rk, inv_v, out=Z)
             rho = _dot(rk, Z)
             if k >= 10 * n + 10:  # cannot happen in exact arithmetic
                 break

@@ -12,6 +12,15 @@ face array (from a :class:`~denoise.geometry.Topology`) and holds
 * the 1-ring of every vertex grouped by valence, so per-vertex medians are computed
   with ``numpy.sort`` along rows of dense blocks instead of a loop over vertices.
 
+With ``reorder=True`` the system rows are the active vertices in reverse
+Cuthill--McKee order (:attr:`KernelGraph.active` then gives the mesh vertex of every
+row) and the edges are sorted by row.  Nothing changes but the numbering, up to the
+rounding of sums; the gathers of the kernel and the sparse products then touch memory
+nearly in order, which matters on large meshes whose vertex order is poor (a
+subdivided mesh appends new vertices far from their neighbours).  Method ``ours``
+solves on such a graph and keeps the mesh order for its public
+:meth:`~denoise.method.OursSolver.operators`.
+
 Coordinates are passed per call, so a slider change re-runs without rebuilding it.
 """
 
@@ -21,6 +30,7 @@ import weakref
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from .geometry import Topology
 
@@ -61,17 +71,26 @@ class KernelGraph:
     topology : Topology
         Connectivity of the mesh (edges, adjacency).  Use :meth:`for_topology` to get
         the cached instance belonging to a topology.
+    reorder : bool
+        Number the rows in reverse Cuthill--McKee order (see the module docstring)
+        instead of ascending mesh order.
 
     Attributes
     ----------
     n_vertices : int
         Vertices of the mesh.
     active : numpy.ndarray of int64
-        Vertices with at least one edge, ascending; the system is solved on these.
+        Mesh vertex of every row of the system: the vertices with at least one edge,
+        ascending unless ``reorder``.
     n : int
         ``len(active)``, the size of the system.
+    identity : bool
+        The rows are the mesh vertices in mesh order (no isolated vertex, no reorder).
     edges : numpy.ndarray, shape (E, 2)
-        Undirected edges in active numbering (``edges[:, 0] < edges[:, 1]``).
+        Undirected edges in row numbering (``edges[:, 0] < edges[:, 1]``); in topology
+        edge order, or sorted by rows if ``reorder``.
+    e0, e1 : numpy.ndarray
+        The two columns of ``edges``, contiguous, in the index dtype of the pattern.
     indptr, indices : numpy.ndarray
         CSR pattern of ``K`` on the active vertices, diagonal included, sorted columns.
     source : numpy.ndarray
@@ -87,17 +106,30 @@ class KernelGraph:
 
     _cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
-    def __init__(self, topology: Topology):
+    def __init__(self, topology: Topology, reorder: bool = False):
         self.topology = topology
+        self.reorder = bool(reorder)
         self.n_vertices = topology.n_vertices
         valence_all = topology.valence
-        self.active = np.flatnonzero(valence_all > 0).astype(np.int64)
-        n = len(self.active)
+        active = np.flatnonzero(valence_all > 0).astype(np.int64)
+        n = len(active)
         self.n = n
         self.all_active = n == self.n_vertices
+        if self.reorder and n > 2 and len(topology.edges):
+            adj = topology.adjacency
+            if not self.all_active:
+                adj = adj[active][:, active]
+            adj = sp.csr_matrix(adj)
+            adj.data = np.ones_like(adj.data, dtype=np.int8)  # data holds edge ids, one is 0
+            active = active[reverse_cuthill_mckee(adj, symmetric_mode=True)]
+        self.active = active
+        self.identity = self.all_active and bool(np.array_equal(active, np.arange(n)))
         local = np.full(self.n_vertices, -1, dtype=np.int64)
         local[self.active] = np.arange(n)
         E = local[topology.edges] if len(topology.edges) else np.zeros((0, 2), np.int64)
+        if self.reorder and len(E):
+            E = np.sort(E, axis=1)
+            E = E[np.lexsort((E[:, 1], E[:, 0]))]
         self.edges = E
         n_edges = len(E)
         self.n_edges = n_edges
@@ -116,6 +148,8 @@ class KernelGraph:
         self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(idt)
         self.diagonal = np.flatnonzero(self.rows == self.indices)
         self.valence = counts - 1
+        self.e0 = np.ascontiguousarray(E[:, 0], dtype=idt)
+        self.e1 = np.ascontiguousarray(E[:, 1], dtype=idt)
 
         # 1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17)
         self._rings: list[tuple[np.ndarray, np.ndarray]] = []
@@ -129,23 +163,62 @@ class KernelGraph:
 
     # ------------------------------------------------------------ construction
     @classmethod
-    def for_topology(cls, topology: Topology) -> KernelGraph:
-        """The graph of ``topology``, built on first use and cached with it."""
-        graph = cls._cache.get(topology)
-        if graph is None:
-            graph = cls(topology)
-            cls._cache[topology] = graph
-        return graph
+    def for_topology(cls, topology: Topology, reorder: bool = False) -> KernelGraph:
+        """The graph of ``topology``, built on first use and cached with it.
+
+        Parameters
+        ----------
+        topology : Topology
+        reorder : bool
+            The reverse Cuthill--McKee numbered graph instead of the mesh-ordered one
+            (the two are cached separately).
+
+        Returns
+        -------
+        KernelGraph
+        """
+        graphs = cls._cache.get(topology)
+        if graphs is None:
+            graphs = cls._cache[topology] = {}
+        key = bool(reorder)
+        if key not in graphs:
+            graphs[key] = cls(topology, reorder=key)
+        return graphs[key]
 
     # ----------------------------------------------------------------- values
     def restrict(self, U: np.ndarray) -> np.ndarray:
-        """Rows of the active vertices (``U`` itself when every vertex is active)."""
-        return U if self.all_active else U[self.active]
+        """Rows of the system, ``U[active]`` (``U`` itself when :attr:`identity`)."""
+        return U if self.identity else U[self.active]
+
+    def restrict_t(self, U: np.ndarray) -> np.ndarray:
+        """The rows of :meth:`restrict` as a new coordinate-major array, shape ``(3, n)``."""
+        U = np.asarray(U, dtype=np.float64)
+        if self.identity:
+            return np.ascontiguousarray(U.T)
+        return np.ascontiguousarray(U[self.active].T)
 
     def edge_lengths(self, U: np.ndarray) -> np.ndarray:
-        """Edge lengths ``(E,)`` of active coordinates ``U`` (shape ``(n, 3)``)."""
-        d = U[self.edges[:, 0]] - U[self.edges[:, 1]]
-        return np.sqrt(np.einsum("ij,ij->i", d, d))
+        """Edge lengths ``(E,)`` of the coordinates ``U`` of the rows, shape ``(n, 3)``."""
+        return self.edge_lengths_t(np.ascontiguousarray(np.asarray(U, dtype=np.float64).T))
+
+    def edge_lengths_t(self, Ut: np.ndarray) -> np.ndarray:
+        """Edge lengths ``(E,)`` from coordinate-major coordinates ``Ut``, shape ``(3, n)``.
+
+        One 1-D gather per coordinate and edge end; faster than gathering rows of an
+        ``(n, 3)`` array.
+        """
+        acc = None
+        for row in Ut:
+            d = row[self.e0]
+            d -= row[self.e1]
+            d *= d
+            if acc is None:
+                acc = d
+            else:
+                acc += d
+        if acc is None:
+            return np.zeros(0)
+        return np.sqrt(acc, out=acc)
 
     def vertex_mad(self, lengths: np.ndarray) -> np.ndarray:
         """Per-vertex MAD of the 1-ring edge lengths ``(n,)`` (Eq. 17, METHOD.md).
@@ -182,7 +255,7 @@ class KernelGraph:
     def vertex_normals(self, U: np.ndarray) -> np.ndarray:
         """Unit area-weighted vertex normals of the active coordinates ``U``."""
         F = self.topology.F
-        if self.all_active:
+        if self.identity:
             full = U
         else:
             full = np.zeros((self.n_vertices, 3))

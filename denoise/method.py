@@ -43,7 +43,7 @@ from .geometry import Topology
 from .kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
 from .mesh import MeshError, as_mesh
 from .registry import Method, Param, Progress, register
-from .solve import cg
+from .solve import cg_steps
 
 __all__ = ["OursSolver", "denoise", "OURS", "PARAMS", "PRESETS"]
 
@@ -152,8 +152,16 @@ class OursSolver:
         Triangles (give ``F`` and ``n_vertices``, or ``topology``).
     n_vertices : int, optional
     topology : Topology, optional
-        Reused as is; the kernel graph is cached with it, so every solver (and every
+        Reused as is; the kernel graphs are cached with it, so every solver (and every
         registry call) built on the same topology shares one precomputation.
+
+    Attributes
+    ----------
+    graph : KernelGraph
+        The graph in mesh vertex order, used by :meth:`operators` (built on first use).
+    system_graph : KernelGraph
+        The reverse Cuthill--McKee numbered graph that :meth:`steps` solves on (built
+        on first use, or by :meth:`prepare`).
 
     Examples
     --------
@@ -162,39 +170,61 @@ class OursSolver:
     >>> info["records"][-1]["cg_iterations"]                # doctest: +SKIP
     """
 
+    #: Seconds of work after which :meth:`steps` yields inside an outer iteration
+    #: (between the balancing and the solve, and between CG iterations).
+    yield_seconds = 0.05
+
     def __init__(self, F=None, n_vertices: int | None = None, *, topology: Topology | None = None):
         if topology is None:
             if F is None or n_vertices is None:
                 raise ValueError("give F and n_vertices, or topology")
             topology = Topology(np.asarray(F, dtype=np.int64), int(n_vertices))
         self.topology = topology
-        self.graph = KernelGraph.for_topology(topology)
+
+    @property
+    def graph(self) -> KernelGraph:
+        return KernelGraph.for_topology(self.topology)
+
+    @property
+    def system_graph(self) -> KernelGraph:
+        return KernelGraph.for_topology(self.topology, reorder=True)
+
+    def prepare(self) -> OursSolver:
+        """Build the precomputation of :meth:`steps` now (it is cached); returns ``self``."""
+        _ = self.system_graph
+        return self
 
     def steps(self, V, **params) -> Generator[Progress, None, tuple[np.ndarray, dict]]:
         """Generator over the outer iterations; returns ``(U, info)``.
 
         Parameters are those of :data:`PARAMS` (missing ones take their defaults).
-        ``info["records"]`` has one dict per outer iteration: ``h``, ``alpha``,
-        ``beta``, ``sinkhorn_iterations``, ``sinkhorn_matvecs``, ``sinkhorn_residual``,
-        ``sinkhorn_converged``, ``cg_iterations``, ``cg_residual`` (max over x, y, z),
-        ``cg_converged``, ``change`` (max vertex displacement) and ``seconds``.
+        Besides one :class:`~denoise.registry.Progress` after every outer iteration
+        (``iteration`` = iterations done), it yields inside a long iteration, after the
+        balancing and between CG iterations, once :attr:`yield_seconds` of work have
+        passed, so that a consumer can stop the run without waiting for a whole
+        iteration.  ``info["records"]`` has one dict per outer iteration: ``h``,
+        ``alpha``, ``beta``, ``sinkhorn_iterations``, ``sinkhorn_matvecs``,
+        ``sinkhorn_residual``, ``sinkhorn_converged``, ``cg_iterations``,
+        ``cg_residual`` (max over x, y, z), ``cg_converged``, ``change`` (max vertex
+        displacement), ``seconds`` and ``cpu_seconds``.
         """
         p = self._params(params)
         V = np.asarray(V, dtype=np.float64)
-        if V.shape != (self.graph.n_vertices, 3):
-            raise MeshError(f"V should have shape ({self.graph.n_vertices}, 3), shape is {V.shape}")
-        g = self.graph
+        if V.shape != (self.topology.n_vertices, 3):
+            raise MeshError(f"V should have shape ({self.topology.n_vertices}, 3), shape is {V.shape}")
         out = V.copy()
         records: list[dict] = []
-        if g.n == 0 or g.n_edges == 0:
+        if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:
             yield Progress(1.0, "no edges: nothing to do", 0)
             return out, {"iterations": 0, "records": records}
-        v = np.array(g.restrict(V), dtype=np.float64, order="C")
+        g = self.system_graph
+        v = g.restrict_t(V)  # (3, n), rows in the graph's order
         u = v.copy()
         x_prev = None
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
+        last_yield = time.perf_counter()
         for k in range(n_outer):
             t0, c0 = time.perf_counter(), time.process_time()
             first = k % steps_per_round == 0
@@ -202,17 +232,39 @@ class OursSolver:
                 data = data + (v - u)  # residual feedback (extension)
             # rhs: the round's data in every step ('input') or only in its first step
             rhs_src = data if (p["rhs"] == "input" or first) else u
-            ops = self.operators(u, rhs_src, x0=x_prev, _checked=p)
+            ops, Av = self._assemble(g, u, rhs_src, x_prev, p)
             x_prev = np.where(ops.x > 0, ops.x, 1.0)  # warm start of the next balancing
-            binfo, alpha, beta, A, b = ops.balance_info, ops.alpha, ops.beta, ops.A, ops.b
-            u_new, cinfo = cg(A, b, u, rtol=float(p["cg_tol"]), maxiter=int(p["cg_maxiter"]))
-            change = float(np.sqrt(((u_new - u) ** 2).sum(axis=1)).max())
+            binfo = ops.balance_info
+            # CG starts at u; when the right-hand side was made from u itself, the
+            # initial residual b - A u is already known
+            r0 = ops.b - Av if rhs_src is u else None
+            now = time.perf_counter()
+            if now - last_yield >= self.yield_seconds:
+                last_yield = now
+                yield Progress((k + 0.5) / n_outer,
+                               f"outer {k + 1}/{n_outer}: balanced in {binfo.iterations} it", k)
+            solve = cg_steps(ops.A, ops.b, u, r0t=r0, rtol=float(p["cg_tol"]),
+                             maxiter=int(p["cg_maxiter"]), yield_every=1)
+            while True:
+                try:
+                    cg_it = next(solve)
+                except StopIteration as stop:
+                    u_new, cinfo = stop.value
+                    break
+                now = time.perf_counter()
+                if now - last_yield >= self.yield_seconds:
+                    last_yield = now
+                    yield Progress((k + 0.5) / n_outer,
+                                   f"outer {k + 1}/{n_outer}: CG {cg_it} it", k)
+            dU = u_new - u
+            dU *= dU
+            change = float(np.sqrt(dU.sum(axis=0)).max())
             u = u_new
             rec = {
                 "iteration": k + 1,
                 "h": ops.h,
-                "alpha": alpha,
-                "beta": beta,
+                "alpha": ops.alpha,
+                "beta": ops.beta,
                 "sinkhorn_iterations": binfo.iterations,
                 "sinkhorn_matvecs": binfo.matvecs,
                 "sinkhorn_residual": binfo.residual,
@@ -226,13 +278,11 @@ class OursSolver:
             }
             rec["cpu_seconds"] = time.process_time() - c0
             records.append(rec)
+            last_yield = time.perf_counter()
             yield Progress((k + 1) / n_outer,
                            f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
                            f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1)
-        if g.all_active:
-            out = u
-        else:
-            out[g.active] = u
+        out[g.active] = u.T
         info = {
             "iterations": len(records),
             "records": records,
@@ -246,8 +296,8 @@ class OursSolver:
         Parameters
         ----------
         U : numpy.ndarray, shape (n_active, 3)
-            Current estimate on :attr:`KernelGraph.active` (all vertices for a mesh
-            without isolated ones).
+            Current estimate on :attr:`KernelGraph.active` of :attr:`graph` (all
+            vertices for a mesh without isolated ones), in mesh order.
         V : numpy.ndarray, shape (n_active, 3), optional
             Signal of the right-hand side ``b = (I + alpha L) V`` (default ``U``); the
             caller picks it by ``rhs`` (:meth:`steps`), ``params['rhs']`` is not used here.
@@ -261,28 +311,38 @@ class OursSolver:
         Operators
             ``h``, edge similarities ``s``, ``K``, scaling ``x``, ``W``, ``alpha``,
             ``beta``, the system matrix ``A = I + (alpha+beta) L`` and right-hand side
-            ``b`` of Eq. 16.
+            ``b`` of Eq. 16 (shape ``(n_active, 3)``), all in the numbering of
+            :attr:`graph`.
         """
         p = _checked if _checked is not None else self._params(params)
-        g = self.graph
-        u = np.asarray(U, dtype=np.float64)
-        v = u if V is None else np.asarray(V, dtype=np.float64)
+        ut = np.ascontiguousarray(np.asarray(U, dtype=np.float64).T)
+        vt = ut if V is None else np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
+        ops, _ = self._assemble(self.graph, ut, vt, x0, p)
+        ops.b = np.ascontiguousarray(ops.b.T)
+        return ops
+
+    @staticmethod
+    def _assemble(g: KernelGraph, ut: np.ndarray, vt: np.ndarray, x0, p) -> tuple[Operators, np.ndarray]:
+        """Operators at ``ut`` with ``b`` from ``vt`` (both ``(3, n)``); also ``A vt``.
+
+        ``b`` of the returned :class:`Operators` is coordinate-major here.
+        """
         kd = 1.0 if p["self_loops"] else 0.0
-        lengths = g.edge_lengths(u)
+        lengths = g.edge_lengths_t(ut)
         if p["bandwidth"] is not None:
             h = float(p["bandwidth"])
         else:
             h = bandwidth(g, lengths, p["bandwidth_rule"])
         h *= float(p["bandwidth_scale"])
-        s = edge_similarity(g, u, h, lengths=lengths, kernel=p["kernel"],
+        s = edge_similarity(g, ut.T, h, lengths=lengths, kernel=p["kernel"],
                             normal_sigma=float(p["normal_sigma"]))
-        Kdata = g.fill(s, kd)
-        K = g.matrix(Kdata)
+        K = g.matrix(g.fill(s, kd))
         x, binfo = balance(K, method=p["balancing"], x0=x0, tol=float(p["sinkhorn_tol"]),
                            maxiter=int(p["sinkhorn_maxiter"]))
         dead = x <= 0  # rows of K without any weight: those vertices stay in place
         # weighted degree without the diagonal, d_i = sum_{j~i} s_ij
-        d = np.bincount(g.edges[:, 0], s, g.n) + np.bincount(g.edges[:, 1], s, g.n)
+        d = np.bincount(g.e0, s, g.n)
+        d += np.bincount(g.e1, s, g.n)
         live_d = d[d > 0]
         dmin = float(live_d.min()) if live_d.size else 0.0
         dmax = float(live_d.max()) if live_d.size else 0.0
@@ -290,15 +350,23 @@ class OursSolver:
         beta = p["beta"] if p["beta"] is not None else (1.0 / dmax if dmax > 0 else 0.0)
         alpha, beta = float(alpha), float(beta)
         # W = X K X on the cached pattern: per-edge values x_i s_ij x_j, one gather
-        w_edges = s * x[g.edges[:, 0]]
-        w_edges *= x[g.edges[:, 1]]
+        w_edges = s * x[g.e0]
+        w_edges *= x[g.e1]
         w_diag = kd * x * x
         w_diag[dead] = 1.0
         c = alpha + beta
         A = g.matrix(g.fill(w_edges * (-c), (1.0 + c) - c * w_diag))
         # b = (I + alpha L) v, with L v = (A v - v) / c, so W itself is never formed
-        b = v + (alpha / c) * (A @ v - v) if c > 0 else v.copy()
-        return Operators(g, h, s, K, x, w_edges, w_diag, alpha, beta, A, b, binfo)
+        Av = np.empty_like(vt)
+        for j in range(len(vt)):
+            Av[j] = A @ vt[j]
+        if c > 0:
+            b = Av - vt
+            b *= alpha / c
+            b += vt
+        else:
+            b = vt.copy()
+        return Operators(g, h, s, K, x, w_edges, w_diag, alpha, beta, A, b, binfo), Av
 
     def _params(self, params) -> dict:
         unknown = set(params) - set(_DEFAULTS)

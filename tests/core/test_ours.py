@@ -363,6 +363,8 @@ def test_registry_run_generator_and_shared_precompute():
     assert KernelGraph.for_topology(topo) is KernelGraph.for_topology(topo)
     gen = m.steps(N, F, preset="paper", topology=topo, outer_iterations=50)
     first = next(gen)
+    while first.iteration == 0:  # a yield inside the first outer iteration (slow machine)
+        first = next(gen)
     assert first.iteration == 1
     gen.close()  # stopping between steps works
     rec = res.info["records"][0]

@@ -597,6 +597,9 @@ class MainWindow(QMainWindow):
         self._drawn.discard(key)
         st.results[key] = res
         self.table_model.set_result(key, res.row)
+        if st.scan:  # the title shows Q, known only now
+            self.grid.update_view(key, title=st.view_title(key))
+            self._schedule_render()
         self.slot_finished.emit(key)
         if st.finished():
             self._update_progress()

@@ -32,6 +32,7 @@ TITLE_PT = 13
 #: Height of the strip under the views that holds the shared scalar bar (fraction of
 #: the window), so the bar never covers a mesh.
 BAR_STRIP = 0.075
+BAR_PT = 12
 #: Redraw only the changed views after a parameter change (about 1/n of a full frame).
 PARTIAL_RENDER = True
 FIT_ZOOM = 1.0  # VTK fits the bounding sphere; more would crop long bones
@@ -95,6 +96,8 @@ class ComparisonGrid(QWidget):
         self.lut.scalar_range = (0.0, 1.0)
         self.scalar_bar = None
         self.bar_renderer = None
+        self.bar_title: vtkTextActor | None = None
+        self._bar_fonts: list = []
         self.mode = "shaded"
         self.wireframe = False
         self.parallel = False
@@ -203,20 +206,34 @@ class ComparisonGrid(QWidget):
         bar.SetNumberOfLabels(5)
         bar.SetLabelFormat("%.3g")
         bar.UnconstrainedFontSizeOn()
-        bar.SetTextPositionToPrecedeScalarBar()  # title and labels above the bar
+        bar.SetTextPositionToPrecedeScalarBar()  # labels under the bar
+        bar.SetTitle(" ")  # the title is a text actor of its own, left of the bar
         pos = bar.GetPositionCoordinate()
         pos.SetCoordinateSystemToNormalizedViewport()
-        pos.SetValue(0.25, 0.08)
-        bar.SetWidth(0.5)
-        bar.SetHeight(0.88)
-        bar.SetBarRatio(0.3)
-        for tp, size in ((bar.GetTitleTextProperty(), 12), (bar.GetLabelTextProperty(), 11)):
-            tp.SetColor(1.0, 1.0, 1.0)
-            tp.SetFontSize(size)
-            tp.ShadowOn()
-            tp.BoldOff()
-            tp.ItalicOff()
+        pos.SetValue(0.36, 0.04)
+        bar.SetWidth(0.6)
+        bar.SetHeight(0.92)
+        bar.SetBarRatio(0.45)
+        title = vtkTextActor()
+        title.SetTextScaleModeToNone()
+        tpos = title.GetPositionCoordinate()
+        tpos.SetCoordinateSystemToNormalizedViewport()
+        tpos.SetValue(0.34, 0.5)
+        tp = title.GetTextProperty()
+        tp.SetJustificationToRight()
+        tp.SetVerticalJustificationToCentered()
+        # Scaled with a screenshot's resolution (the bar's own labels scale with the bar).
+        self._bar_fonts = [(tp, BAR_PT + 1)]
+        for prop, size in self._bar_fonts + [(bar.GetTitleTextProperty(), BAR_PT),
+                                             (bar.GetLabelTextProperty(), BAR_PT)]:
+            prop.SetColor(1.0, 1.0, 1.0)
+            prop.SetFontSize(size)
+            prop.ShadowOn()
+            prop.BoldOff()
+            prop.ItalicOff()
         strip.AddViewProp(bar)
+        strip.AddViewProp(title)
+        self.bar_title = title
         p.ren_win.AddRenderer(strip)
         self.bar_renderer = strip
         self.scalar_bar = bar
@@ -264,7 +281,8 @@ class ComparisonGrid(QWidget):
                 m.SelectColorArray(DISTANCE)
         if self.scalar_bar is not None:
             self.scalar_bar.SetVisibility(colored)
-            self.scalar_bar.SetTitle(bar_title or " ")
+            self.bar_title.SetVisibility(colored)
+            self.bar_title.SetInput(bar_title or " ")
 
     def render(self, keys: list[str] | None = None) -> None:
         """Draw the views now, then emit :attr:`rendered`.
@@ -356,15 +374,16 @@ class ComparisonGrid(QWidget):
         if p is None:
             raise RuntimeError("nothing is shown yet")
         scale = int(scale)
-        for t in self.titles.values():  # titles have a pixel size: scale them with the image
-            t.GetTextProperty().SetFontSize(TITLE_PT * scale)
+        fonts = [(t.GetTextProperty(), TITLE_PT) for t in self.titles.values()] + self._bar_fonts
+        for prop, size in fonts:  # text has a pixel size: scale it with the image
+            prop.SetFontSize(size * scale)
         try:
             self.render()  # pyvista's screenshot reads the last frame
             img = p.screenshot(None, transparent_background=transparent, scale=scale,
                                return_img=True)
         finally:
-            for t in self.titles.values():
-                t.GetTextProperty().SetFontSize(TITLE_PT)
+            for prop, size in fonts:
+                prop.SetFontSize(size)
             if scale != 1:
                 self.render()
         if key is None:

@@ -134,9 +134,10 @@ def test_real_scan_shows_displacement_and_q_only(qtbot, tmp_path, sphere_path):
     assert np.array_equal(st.case.noisy, st.mesh.V)  # no noise injected
     assert win.grid.keys == ["clean", "laplacian:default"]  # the input and the method
     assert "no ground truth" in win.grid.titles["clean"].GetInput()
+    assert "Q " in win.grid.titles["laplacian:default"].GetInput()
     assert win.color_panel.modes() == list(SCAN_MODES)
     assert win.color_panel.mode_key() == "displacement"
-    assert "displacement from the input" in win.grid.scalar_bar.GetTitle()
+    assert "displacement from the input" in win.grid.bar_title.GetInput()
     res = st.results["laplacian:default"]
     assert np.allclose(res.distance, np.linalg.norm(res.result.U - st.mesh.V, axis=1))
     assert res.distance.max() > 0

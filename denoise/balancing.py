@@ -56,11 +56,16 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.einsum("i,i->", a, b))
 
 
-def _setup(K, x0):
+def _setup(K, x0, rowsum=None):
     n = K.shape[0]
     if K.shape != (n, n):
         raise ValueError(f"K should be square, shape is {K.shape}")
-    rowsum = np.asarray(K @ np.ones(n)).reshape(-1)
+    if rowsum is None:
+        rowsum = np.asarray(K @ np.ones(n)).reshape(-1)
+    else:
+        rowsum = np.asarray(rowsum, dtype=np.float64).reshape(-1)
+        if rowsum.shape != (n,):
+            raise ValueError(f"rowsum should have shape ({n},), shape is {rowsum.shape}")
     if np.any(rowsum < 0) or not np.all(np.isfinite(rowsum)):
         raise ValueError("K should be nonnegative and finite")
     live = rowsum > 0
@@ -92,6 +97,7 @@ def knight_ruiz(
     callback: Callable[[np.ndarray, float], object] | None = None,
     delta: float = 0.1,
     Delta: float = 3.0,
+    rowsum: np.ndarray | None = None,
 ) -> tuple[np.ndarray, BalanceInfo]:
     """Balance a symmetric nonnegative matrix by the Knight--Ruiz Newton method.
 
@@ -111,6 +117,9 @@ def knight_ruiz(
     delta, Delta : float
         Bounds on the Newton update factor ``y`` (the inner CG stops at the boundary of
         ``delta <= y <= Delta``), as in Knight & Ruiz (2013), Algorithm 3.
+    rowsum : numpy.ndarray, shape (n,), optional
+        ``K @ 1`` if the caller already has it (saves one product; not counted in
+        ``matvecs`` then).
 
     Returns
     -------
@@ -125,10 +134,10 @@ def knight_ruiz(
     ``x * (K x) = 1`` with an inexact inner CG whose tolerance follows the outer
     residual (forcing terms ``eta``), which keeps the total number of products low.
     """
-    x, live, zero_rows = _setup(K, x0)
+    x, live, zero_rows = _setup(K, x0, rowsum)
     n = len(x)
     Kx = np.asarray(K @ x).reshape(-1)
-    matvecs = 2
+    matvecs = 1 if rowsum is not None else 2
     v, rk, res = _resid(x, Kx, live)
     g, etamax = 0.9, 0.1
     eta = etamax
@@ -212,6 +221,7 @@ def sinkhorn_knopp(
     tol: float = 1e-10,
     maxiter: int = 10000,
     callback: Callable[[np.ndarray, float], object] | None = None,
+    rowsum: np.ndarray | None = None,
 ) -> tuple[np.ndarray, BalanceInfo]:
     """Balance a symmetric nonnegative matrix by the symmetric Sinkhorn--Knopp iteration.
 
@@ -231,15 +241,17 @@ def sinkhorn_knopp(
         Sweeps at most (one product with ``K`` each).
     callback : callable, optional
         ``callback(x, residual)`` after every sweep.
+    rowsum : numpy.ndarray, shape (n,), optional
+        ``K @ 1`` if the caller already has it (saves one product).
 
     Returns
     -------
     x : numpy.ndarray, shape (n,)
     info : BalanceInfo
     """
-    x, live, zero_rows = _setup(K, x0)
+    x, live, zero_rows = _setup(K, x0, rowsum)
     Kx = np.asarray(K @ x).reshape(-1)
-    matvecs = 2
+    matvecs = 1 if rowsum is not None else 2
     v, _, res = _resid(x, Kx, live)
     it = 0
     while res > tol and it < maxiter:

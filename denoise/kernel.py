@@ -89,8 +89,8 @@ class KernelGraph:
     edges : numpy.ndarray, shape (E, 2)
         Undirected edges in row numbering (``edges[:, 0] < edges[:, 1]``); in topology
         edge order, or sorted by rows if ``reorder``.
-    e0, e1 : numpy.ndarray
-        The two columns of ``edges``, contiguous, in the index dtype of the pattern.
+    e0, e1 : numpy.ndarray of intp
+        The two columns of ``edges``, contiguous.
     indptr, indices : numpy.ndarray
         CSR pattern of ``K`` on the active vertices, diagonal included, sorted columns.
     source : numpy.ndarray
@@ -143,13 +143,15 @@ class KernelGraph:
         idt = _index_dtype(max(len(rows), n) + 1)
         self.rows = rows[order].astype(idt)
         self.indices = cols[order].astype(idt)
-        self.source = src[order].astype(_index_dtype(n_edges + 1))
+        # gather indices are kept as intp: numpy converts any other index dtype to intp
+        # on every gather, which costs more than the gather itself
+        self.source = src[order].astype(np.intp)
         counts = np.bincount(rows, minlength=n)
         self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(idt)
         self.diagonal = np.flatnonzero(self.rows == self.indices)
         self.valence = counts - 1
-        self.e0 = np.ascontiguousarray(E[:, 0], dtype=idt)
-        self.e1 = np.ascontiguousarray(E[:, 1], dtype=idt)
+        self.e0 = np.ascontiguousarray(E[:, 0], dtype=np.intp)
+        self.e1 = np.ascontiguousarray(E[:, 1], dtype=np.intp)
 
         # 1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17)
         self._rings: list[tuple[np.ndarray, np.ndarray]] = []
@@ -193,9 +195,13 @@ class KernelGraph:
     def restrict_t(self, U: np.ndarray) -> np.ndarray:
         """The rows of :meth:`restrict` as a new coordinate-major array, shape ``(3, n)``."""
         U = np.asarray(U, dtype=np.float64)
+        Ut = np.ascontiguousarray(U.T)
         if self.identity:
-            return np.ascontiguousarray(U.T)
-        return np.ascontiguousarray(U[self.active].T)
+            return Ut
+        out = np.empty((3, self.n))
+        for c in range(3):
+            np.take(Ut[c], self.active, out=out[c])
+        return out
 
     def edge_lengths(self, U: np.ndarray) -> np.ndarray:
         """Edge lengths ``(E,)`` of the coordinates ``U`` of the rows, shape ``(n, 3)``."""

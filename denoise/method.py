@@ -337,12 +337,12 @@ class OursSolver:
         s = edge_similarity(g, ut.T, h, lengths=lengths, kernel=p["kernel"],
                             normal_sigma=float(p["normal_sigma"]))
         K = g.matrix(g.fill(s, kd))
-        x, binfo = balance(K, method=p["balancing"], x0=x0, tol=float(p["sinkhorn_tol"]),
-                           maxiter=int(p["sinkhorn_maxiter"]))
-        dead = x <= 0  # rows of K without any weight: those vertices stay in place
-        # weighted degree without the diagonal, d_i = sum_{j~i} s_ij
+        # weighted degree without the diagonal, d_i = sum_{j~i} s_ij; K 1 = d + kd
         d = np.bincount(g.e0, s, g.n)
         d += np.bincount(g.e1, s, g.n)
+        x, binfo = balance(K, method=p["balancing"], x0=x0, tol=float(p["sinkhorn_tol"]),
+                           maxiter=int(p["sinkhorn_maxiter"]), rowsum=d + kd)
+        dead = x <= 0  # rows of K without any weight: those vertices stay in place
         live_d = d[d > 0]
         dmin = float(live_d.min()) if live_d.size else 0.0
         dmax = float(live_d.max()) if live_d.size else 0.0

@@ -178,6 +178,7 @@ def cg_steps(
     rr = _rowdot(Rt, Rt)
     active = np.sqrt(rr) > bound
     Pt = Rt.copy()
+    scratch = np.empty(n)
     it = 0
     while active.any() and it < maxiter:
         it += 1
@@ -189,7 +190,7 @@ def cg_steps(
                 active[j] = False
                 continue
             a = rr[j] / pq
-            Xt[j] += a * p
+            Xt[j] += np.multiply(p, a, out=scratch)
             q *= a
             r -= q
             rr_new = _dot(r, r)
@@ -205,7 +206,8 @@ def cg_steps(
             yield it
     rnorm = np.empty(k)
     for j in range(k):
-        res = Bt[j] - A @ Xt[j]
+        res = A @ Xt[j]
+        res -= Bt[j]
         rnorm[j] = np.sqrt(_dot(res, res))
     rel = np.divide(rnorm, bnorm, out=rnorm.copy(), where=bnorm > 0)
     converged = bool(np.all(np.sqrt(rr) <= bound))

@@ -73,10 +73,12 @@ class PatchStructure:
 
     Attributes
     ----------
-    indptr, cols : numpy.ndarray
-        CSR of the patches: patch ``j`` is ``cols[indptr[j]:indptr[j + 1]]`` (sorted).
-        The relation is symmetric, so row ``i`` also lists the patches containing face
-        ``i``, the candidates for its guidance.
+    indptr, cols, rows : numpy.ndarray
+        CSR of the patches: patch ``j`` is ``cols[indptr[j]:indptr[j + 1]]`` (sorted);
+        ``rows`` repeats ``j`` along it.  The relation is symmetric, so row ``i`` also
+        lists the patches containing face ``i``, the candidates for its guidance.
+    ones : scipy.sparse.csr_matrix
+        The same pattern as an ``(m, m)`` matrix of ones (patch sums).
     blocks : tuple of (faces, members, pair_ids)
         The patches grouped by size for the pairwise comparisons.  ``members`` is
         ``(len(faces), K)``, padded with the patch's own face (a repeat does not change a
@@ -93,6 +95,8 @@ class PatchStructure:
 
     indptr: np.ndarray
     cols: np.ndarray
+    rows: np.ndarray
+    ones: sp.csr_matrix
     blocks: tuple
     face_pairs: np.ndarray
     pairs: np.ndarray
@@ -173,8 +177,10 @@ def patch_structure(topology: Topology) -> PatchStructure:
             inner_pairs = np.zeros(0, np.int64)
         for arr in (face_pairs, inner_indptr, inner_pairs):
             arr.setflags(write=False)
+        rows = np.repeat(np.arange(m, dtype=np.int64), size)
+        rows.setflags(write=False)
         return PatchStructure(
-            indptr, cols, tuple(blocks), face_pairs, pairs, inner_indptr, inner_pairs
+            indptr, cols, rows, A, tuple(blocks), face_pairs, pairs, inner_indptr, inner_pairs
         )
 
     return _cached(topology, "patches", build)
@@ -397,14 +403,26 @@ def face_normals_areas(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.nda
     return unit_rows(X), 0.5 * np.sqrt(rowdot(X, X))
 
 
-def mean_edge_centroid_distance(C: np.ndarray, pairs: np.ndarray, fallback: float) -> float:
-    """Mean centroid distance over edge-adjacent face pairs; ``fallback`` if none or 0."""
+def mean_edge_centroid_distance(C: np.ndarray, pairs: np.ndarray, fallback) -> float:
+    """Mean centroid distance over edge-adjacent face pairs.
+
+    ``fallback`` (a number, or a callable giving one, called only when needed) is used
+    when no two faces share an edge or the mean is 0; 1 if that is not positive either.
+    """
     if len(pairs):
         diff = gather(C, pairs[:, 0]) - gather(C, pairs[:, 1])
         d = np.sqrt(rowdot(diff, diff)).mean()
         if d > 0:
             return float(d)
-    return float(fallback) if fallback > 0 else 1.0
+    value = float(fallback() if callable(fallback) else fallback)
+    return value if value > 0 else 1.0
+
+
+def face_geometry(V: np.ndarray, F: np.ndarray):
+    """Unit normals, areas and centroids of the faces, from one gather of the corners."""
+    a, b, c = corners(V, F)
+    X = np.cross(b - a, c - a)
+    return unit_rows(X), 0.5 * np.sqrt(rowdot(X, X)), (a + b + c) / 3.0
 
 
 def mean_edge_length(V: np.ndarray, topology: Topology) -> float:
@@ -469,6 +487,7 @@ __all__ += [
     "VertexUpdate",
     "centroids",
     "corners",
+    "face_geometry",
     "face_normals_areas",
     "gather",
     "mean_edge_centroid_distance",

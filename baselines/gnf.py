@@ -30,14 +30,13 @@ per run, as in the reference.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from baselines._common import face_neighbourhood, unit_rows
 from baselines._guided import (
     FacePairs,
     VertexUpdate,
     centroids,
-    face_normals_areas,
+    face_geometry,
     gather,
     mean_edge_centroid_distance,
     mean_edge_length,
@@ -68,12 +67,10 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology) -> np.ndarray:
         Unit guidance normals.  Ties in consistency go to the lowest face index.
     """
     ps = patch_structure(topology)
-    m = len(N)
     H = patch_consistency(N, ps)
-    A = sp.csr_matrix((np.ones(len(ps.cols)), ps.cols, ps.indptr), shape=(m, m))
-    means = unit_rows(A @ (areas[:, None] * N))
+    means = unit_rows(ps.ones @ (areas[:, None] * N))
     h = H.take(ps.cols)
-    rows = np.repeat(np.arange(m), np.diff(ps.indptr))
+    rows = ps.rows
     lowest = np.minimum.reduceat(h, ps.indptr[:-1])
     at = np.flatnonzero(h == lowest[rows])
     first = np.ones(len(at), bool)
@@ -130,7 +127,7 @@ def iterate(
     ps = patch_structure(topology)
     yield Progress(0.0, "guided filtering: patches ready", 0)
     C = centroids(U, F)
-    base = mean_edge_centroid_distance(C, ps.pairs, mean_edge_length(U, topology))
+    base = mean_edge_centroid_distance(C, ps.pairs, lambda: mean_edge_length(U, topology))
     if neighbourhood == "geometric":
         nb = radius_neighbourhood(C, topology, radius * base)
     else:
@@ -142,9 +139,10 @@ def iterate(
     total = int(normal_iterations)
     s_abs = base * sigma_s
     for k in range(total):
-        N, areas = face_normals_areas(U, F)
-        C = centroids(U, F)
-        s_abs = sigma_s * mean_edge_centroid_distance(C, ps.pairs, mean_edge_length(U, topology))
+        N, areas, C = face_geometry(U, F)
+        s_abs = sigma_s * mean_edge_centroid_distance(
+            C, ps.pairs, lambda U=U: mean_edge_length(U, topology)
+        )
         G = guidance_normals(N, areas, topology)
         # weights in single precision (they are smooth kernels; the sums stay double)
         C32, G32 = C.astype(np.float32), G.astype(np.float32)

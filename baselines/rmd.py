@@ -48,9 +48,8 @@ import scipy.sparse as sp
 from baselines._common import face_neighbourhood, unit_rows
 from baselines._guided import (
     VertexUpdate,
-    centroids,
     edge_face_pairs,
-    face_normals_areas,
+    face_geometry,
     gather,
     mean_edge_centroid_distance,
     mean_edge_length,
@@ -84,9 +83,10 @@ def filter_normals(U, F, *, topology, sigma_s, passes):
     m = topology.n_faces
     nb = face_neighbourhood(topology, "vertex", include_self=True)
     rows, cols = nb.rows, nb.cols
-    N, areas = face_normals_areas(U, F)
-    C = centroids(U, F)
-    sc = mean_edge_centroid_distance(C, topology.face_adjacency_edge, mean_edge_length(U, topology))
+    N, areas, C = face_geometry(U, F)
+    sc = mean_edge_centroid_distance(
+        C, topology.face_adjacency_edge, lambda: mean_edge_length(U, topology)
+    )
     dc = gather(C, rows) - gather(C, cols)
     base = areas.take(cols) * np.exp(rowdot(dc, dc) * (-0.5 / sc**2))
     for _ in range(int(passes)):

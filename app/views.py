@@ -6,9 +6,11 @@ and one scalar bar hold for every view.  Only the GUI thread calls into this mod
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pyvista as pv
-from PySide6.QtCore import Qt, Signal
+from PySide6.QtCore import Qt, QTimer, Signal
 from PySide6.QtWidgets import QLabel, QVBoxLayout, QWidget
 from pyvistaqt import QtInteractor
 from vtkmodules.vtkRenderingCore import vtkTextActor
@@ -38,6 +40,59 @@ PARTIAL_RENDER = True
 FIT_ZOOM = 1.0  # VTK fits the bounding sphere; more would crop long bones
 # Array names on every view's PolyData.
 ANGLE, DISTANCE = "angle_deg", "distance"
+#: Views of a mesh with more faces are drawn from a coarse proxy while the camera moves
+#: (software rendering draws about 3M triangles a second); the full mesh is drawn again
+#: SETTLE_MS after the last movement.
+LOD_FACES = 250_000
+LOD_VERTICES = 20_000  # about this many vertices in the proxy
+SETTLE_MS = 250
+
+
+def cluster_proxy(V: np.ndarray, F: np.ndarray, target: int = LOD_VERTICES):
+    """A coarse stand-in of a mesh by vertex clustering on a uniform grid.
+
+    Parameters
+    ----------
+    V : numpy.ndarray, shape (n, 3)
+    F : numpy.ndarray, shape (m, 3)
+    target : int
+        About how many clusters (proxy vertices) to make.
+
+    Returns
+    -------
+    cluster : numpy.ndarray of int, shape (n,)
+        Proxy vertex of each mesh vertex (positions are cluster means, see
+        :func:`proxy_points`).
+    faces : numpy.ndarray of int, shape (k, 3)
+        Proxy triangles (degenerate and duplicate ones dropped).
+    source : numpy.ndarray of int, shape (k,)
+        A mesh face of each proxy triangle (its per-face colour).
+    """
+    V = np.asarray(V, dtype=np.float64)
+    F = np.asarray(F, dtype=np.int64)
+    e1, e2 = V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]]
+    area = 0.5 * float(np.linalg.norm(np.cross(e1, e2), axis=1).sum())
+    cell = math.sqrt(max(area, 1e-300) / max(int(target), 1))
+    lo = V.min(axis=0)
+    ijk = np.floor((V - lo) / cell).astype(np.int64)
+    dims = ijk.max(axis=0) + 1
+    _, cluster = np.unique(ijk[:, 0] + dims[0] * (ijk[:, 1] + dims[1] * ijk[:, 2]),
+                           return_inverse=True)
+    cluster = cluster.ravel()
+    c = cluster[F]
+    keep = np.flatnonzero((c[:, 0] != c[:, 1]) & (c[:, 1] != c[:, 2]) & (c[:, 0] != c[:, 2]))
+    _, first = np.unique(np.sort(c[keep], axis=1), axis=0, return_index=True)
+    source = keep[np.sort(first)]
+    return cluster, c[source], source
+
+
+def proxy_points(values: np.ndarray, cluster: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """Mean of per-vertex ``values`` (n,) or (n, d) over each cluster."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim == 1:
+        return np.bincount(cluster, weights=values, minlength=len(counts)) / counts
+    return np.stack([np.bincount(cluster, weights=values[:, j], minlength=len(counts))
+                     for j in range(values.shape[1])], axis=1) / counts[:, None]
 
 
 def _polydata(V: np.ndarray, F: np.ndarray) -> pv.PolyData:
@@ -103,6 +158,15 @@ class ComparisonGrid(QWidget):
         self.parallel = False
         self._faces: np.ndarray | None = None
         self._saved_camera = None
+        # Level of detail for big meshes: proxy meshes and actors per view.
+        self.proxies: dict[str, pv.PolyData] = {}
+        self.proxy_actors: dict[str, pv.Actor] = {}
+        self._lod = None  # (cluster, faces, source, counts) of the current mesh
+        self.lod_active = False
+        self._settle = QTimer(self)
+        self._settle.setSingleShot(True)
+        self._settle.setInterval(SETTLE_MS)
+        self._settle.timeout.connect(self.end_interaction)
         self.last_drawn: list[str] = []  # views drawn by the last render()
         # The interactor (and its GL context) is made by the first set_views.
         self._placeholder = QLabel("loading…", self)
@@ -132,6 +196,10 @@ class ComparisonGrid(QWidget):
         p.setAcceptDrops(False)  # the main window takes dropped files
         p.iren.clear_key_event_callbacks()  # the window's shortcuts replace pyvista's keys
         p.set_background(BACKGROUND)
+        style = p.iren.interactor.GetInteractorStyle()
+        if style is not None:  # camera drags and wheel steps draw the proxies
+            style.AddObserver("StartInteractionEvent", lambda *_: self.begin_interaction())
+            style.AddObserver("EndInteractionEvent", lambda *_: self._settle.start())
         self._layout.addWidget(p)
         self.plotter = p
         self._saved_camera = camera
@@ -150,6 +218,15 @@ class ComparisonGrid(QWidget):
             Title text per key.
         """
         same_mesh = self._faces is not None and self._faces is F
+        self._settle.stop()
+        self.lod_active = False
+        self.proxies.clear()
+        self.proxy_actors.clear()
+        if len(F) <= LOD_FACES:
+            self._lod = None
+        elif not same_mesh or self._lod is None:
+            cluster, pf, source = cluster_proxy(V, F, LOD_VERTICES)
+            self._lod = (cluster, pf, source, np.bincount(cluster).astype(np.float64))
         shape = grid_shape(len(keys), self._aspect())
         self._new_plotter(shape)
         p = self.plotter
@@ -168,6 +245,16 @@ class ComparisonGrid(QWidget):
             mapper.SetUseLookupTableScalarRange(True)
             self.meshes[key] = mesh
             self.actors[key] = actor
+            if self._lod is not None:
+                cluster, pf, source, counts = self._lod
+                proxy = _polydata(proxy_points(V, cluster, counts), pf)
+                pa = p.add_mesh(proxy, color=BONE, show_scalar_bar=False, reset_camera=False,
+                                pbr=False, smooth_shading=False)
+                pa.mapper.SetLookupTable(self.lut)
+                pa.mapper.SetUseLookupTableScalarRange(True)
+                pa.SetVisibility(False)
+                self.proxies[key] = proxy
+                self.proxy_actors[key] = pa
             self.titles[key] = _title_actor(titles.get(key, key))
             p.renderer.AddViewProp(self.titles[key])
         p.subplot(0, 0)
@@ -260,6 +347,37 @@ class ComparisonGrid(QWidget):
             mesh.point_data[DISTANCE] = np.asarray(distance, dtype=np.float64)
         if title is not None:
             self.titles[key].SetInput(title)
+        proxy = self.proxies.get(key)
+        if proxy is not None:
+            cluster, _, source, counts = self._lod
+            if U is not None:
+                proxy.points = proxy_points(U, cluster, counts)
+            if angle is not None:
+                proxy.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)[source]
+            if distance is not None:
+                proxy.point_data[DISTANCE] = proxy_points(distance, cluster, counts)
+
+    # ---------------------------------------------------------------- level of detail
+    def begin_interaction(self) -> None:
+        """Draw the coarse proxies (big meshes only) until :meth:`end_interaction`."""
+        self._settle.stop()
+        if not self.proxies or self.lod_active:
+            return
+        self.lod_active = True
+        for key, actor in self.actors.items():
+            actor.SetVisibility(False)
+            self.proxy_actors[key].SetVisibility(True)
+
+    def end_interaction(self) -> None:
+        """Back to the full meshes, drawn at once."""
+        self._settle.stop()
+        if not self.lod_active:
+            return
+        self.lod_active = False
+        for key, actor in self.actors.items():
+            actor.SetVisibility(True)
+            self.proxy_actors[key].SetVisibility(False)
+        self.render()
 
     def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str) -> None:
         """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``."""
@@ -270,7 +388,7 @@ class ComparisonGrid(QWidget):
         lo, hi = float(clim[0]), float(clim[1])
         self.lut.scalar_range = (lo, hi if hi > lo else lo + 1e-12)
         colored = COLOR_MODES.get(mode) is not None
-        for actor in self.actors.values():
+        for actor in list(self.actors.values()) + list(self.proxy_actors.values()):
             m = actor.mapper
             m.SetScalarVisibility(colored)
             if mode == "angle":
@@ -347,7 +465,7 @@ class ComparisonGrid(QWidget):
         self.render()
 
     def _apply_style(self) -> None:
-        for actor in self.actors.values():
+        for actor in list(self.actors.values()) + list(self.proxy_actors.values()):
             actor.prop.style = "wireframe" if self.wireframe else "surface"
         if self.plotter is not None:
             self.plotter.renderers[0].camera.parallel_projection = self.parallel
@@ -374,6 +492,7 @@ class ComparisonGrid(QWidget):
         if p is None:
             raise RuntimeError("nothing is shown yet")
         scale = int(scale)
+        self.end_interaction()  # never a proxy in a screenshot
         fonts = [(t.GetTextProperty(), TITLE_PT) for t in self.titles.values()] + self._bar_fonts
         for prop, size in fonts:  # text has a pixel size: scale it with the image
             prop.SetFontSize(size * scale)
@@ -425,6 +544,9 @@ class ComparisonGrid(QWidget):
         The interactor is hidden first: a visible one would still be painted, after
         its render window is finalized, while the window closes (a crash).
         """
+        self._settle.stop()
+        self.proxies.clear()
+        self.proxy_actors.clear()
         if self.plotter is not None:
             self.plotter.hide()
             if self.bar_renderer is not None:

@@ -193,10 +193,24 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
         cam.Azimuth(5.0)
         win.grid.render()
         times.append(1000 * (time.perf_counter() - t))
+    # while the camera moves (a mouse drag), the views are drawn from their proxies
+    moving = []
+    win.grid.begin_interaction()
+    for _ in range(frames):
+        t = time.perf_counter()
+        cam.Azimuth(5.0)
+        win.grid.render()
+        moving.append(1000 * (time.perf_counter() - t))
+    t = time.perf_counter()
+    win.grid.end_interaction()  # the full meshes again
+    settle = 1000 * (time.perf_counter() - t)
     rep = win.state.mesh.report
+    proxy_faces = next(iter(win.grid.proxies.values())).n_cells if win.grid.proxies else 0
     win.close()
     return {"vertices": rep.vertices, "faces": rep.faces, "load_s": t_loaded - t0,
-            "noisy_shown_s": t_done - t0, "frame_ms": times}
+            "first_frame_s": marks.get("frame", t_loaded) - t0,
+            "noisy_shown_s": t_done - t0, "frame_ms": times, "moving_frame_ms": moving,
+            "settle_ms": settle, "proxy_faces": proxy_faces}
 
 
 def bench_redraw(n: int, mesh: str | None):
@@ -285,8 +299,12 @@ def main(argv=None) -> int:
             ft = big["frame_ms"]
             print(f"large mesh ({big['vertices']} vertices, {big['faces']} faces): loaded in "
                   f"{big['load_s']:.2f} s, noisy view and its row after {big['noisy_shown_s']:.2f} s; "
-                  f"frame (camera move + render of 2 views) median {statistics.median(ft):.0f} ms "
-                  f"over {len(ft)} (min {min(ft):.0f}, max {max(ft):.0f})")
+                  f"full frame (camera move + render of 2 views) median {statistics.median(ft):.0f} ms "
+                  f"over {len(ft)} (min {min(ft):.0f}, max {max(ft):.0f}); while moving "
+                  f"({big['proxy_faces']}-face proxies) median "
+                  f"{statistics.median(big['moving_frame_ms']):.0f} ms (max "
+                  f"{max(big['moving_frame_ms']):.0f}); full redraw when the camera rests "
+                  f"{big['settle_ms']:.0f} ms")
     if "launch" not in parts and "redraw" not in parts:
         if args.json:
             Path(args.json).write_text(json.dumps(numbers, indent=1))

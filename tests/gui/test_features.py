@@ -320,3 +320,39 @@ def test_close_mid_run_leaves_no_thread(qtbot, tmp_path, sphere_path, slow_metho
             if t.ident not in before_py and t.is_alive() and not isinstance(t, threading._DummyThread)]
     assert left == []
     qtbot.waitUntil(lambda: pooled_threads() == before_os, timeout=3000)
+
+
+# ------------------------------------------------------------------------ big meshes
+def test_big_mesh_draws_proxies_while_the_camera_moves(qtbot, tmp_path, sphere_path, monkeypatch):
+    """A real mouse drag on the interactor swaps in the coarse proxies, then back."""
+    import app.views as views
+    from app.views import cluster_proxy
+
+    monkeypatch.setattr(views, "LOD_FACES", 100)  # the 1280-face sphere counts as big
+    monkeypatch.setattr(views, "LOD_VERTICES", 80)
+    win = window(qtbot, tmp_path, sphere_path, methods="laplacian")
+    g = win.grid
+    assert set(g.proxies) == set(g.keys)
+    cluster, faces, source = cluster_proxy(win.state.mesh.V, win.state.mesh.F, 80)
+    assert 30 < cluster.max() + 1 < 300 and len(faces) < len(win.state.mesh.F)
+    assert (faces[:, 0] != faces[:, 1]).all() and (source < len(win.state.mesh.F)).all()
+    # the proxy follows the view: cluster means of the result, its faces' angles
+    res = win.state.results["laplacian:default"]
+    proxy = g.proxies["laplacian:default"]
+    counts = np.bincount(cluster)
+    assert np.allclose(proxy.points[cluster[0]], res.result.U[cluster == cluster[0]].mean(axis=0))
+    assert np.allclose(proxy.cell_data["angle_deg"], res.angle[source])
+    assert len(counts) == proxy.n_points
+    iren = g.plotter.iren.interactor
+    w, h = g.plotter.ren_win.GetSize()
+    iren.SetEventInformation(w // 3, h // 2)
+    iren.InvokeEvent("LeftButtonPressEvent")
+    assert g.lod_active
+    assert all(a.GetVisibility() for a in g.proxy_actors.values())
+    assert not any(a.GetVisibility() for a in g.actors.values())
+    iren.SetEventInformation(w // 3 + 40, h // 2 + 10)
+    iren.InvokeEvent("MouseMoveEvent")
+    iren.InvokeEvent("LeftButtonReleaseEvent")
+    qtbot.waitUntil(lambda: not g.lod_active, timeout=3000)
+    assert all(a.GetVisibility() for a in g.actors.values())
+    assert not any(a.GetVisibility() for a in g.proxy_actors.values())

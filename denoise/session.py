@@ -61,6 +61,7 @@ __all__ = [
     "parse_methods",
     "file_sha256",
     "package_versions",
+    "source_commit",
     "save_session",
     "load_session",
     "compare_results",
@@ -70,7 +71,7 @@ FORMAT = "carpal-denoise-session"
 VERSION = 1
 
 #: Packages whose version can change the numbers; a mismatch on load is a warning.
-NUMERIC_PACKAGES = ("carpal-denoise", "numpy", "scipy", "open3d")
+NUMERIC_PACKAGES = ("carpal-denoise", "carpal-denoise-commit", "numpy", "scipy", "open3d")
 _REPORTED_PACKAGES = ("carpal-denoise", "numpy", "scipy", "open3d", "open3d-cpu", "pyvista",
                       "vtk", "matplotlib", "tqdm")
 #: Result columns compared by :func:`compare_results`.
@@ -175,6 +176,27 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
+def source_commit() -> str | None:
+    """The git commit of the source tree this package runs from, if it is a checkout.
+
+    Read from ``.git`` directly (no subprocess).  Uncommitted changes are not seen.
+    """
+    git = Path(__file__).resolve().parent.parent / ".git"
+    try:
+        head = (git / "HEAD").read_text().strip()
+        if not head.startswith("ref:"):
+            return head or None
+        ref = head[4:].strip()
+        if (git / ref).is_file():
+            return (git / ref).read_text().strip() or None
+        for line in (git / "packed-refs").read_text().splitlines():
+            if line.endswith(" " + ref):
+                return line.split()[0]
+    except OSError:
+        return None
+    return None
+
+
 def package_versions() -> dict:
     """Versions of Python, the platform and the installed packages that matter here.
 
@@ -191,6 +213,9 @@ def package_versions() -> dict:
         except metadata.PackageNotFoundError:
             continue
     out["carpal-denoise"] = __version__
+    commit = source_commit()
+    if commit:
+        out["carpal-denoise-commit"] = commit
     if "open3d" not in out and "open3d-cpu" in out:
         out["open3d"] = out["open3d-cpu"]
     out.pop("open3d-cpu", None)

@@ -114,10 +114,12 @@ def test_changed_mesh_is_refused(tmp_path, sphere_file):
 
 def test_other_package_versions_warn(tmp_path, sphere_file):
     s = Session.for_run(sphere_file, noise_level=0.5, methods=[MethodSpec("none")])
-    s.packages = {**s.packages, "numpy": "0.0.1"}
+    s.packages = {**s.packages, "numpy": "0.0.1", "carpal-denoise-commit": "abc"}
     save_session(tmp_path / "s.json", s)
-    with pytest.warns(SessionWarning, match="numpy 0.0.1"):
+    with pytest.warns(SessionWarning) as caught:
         load_session(tmp_path / "s.json")
+    text = " ".join(str(w.message) for w in caught)
+    assert "numpy 0.0.1" in text and "carpal-denoise-commit abc" in text
 
 
 @pytest.mark.parametrize("edit, needle", [
@@ -143,8 +145,9 @@ def test_cli_session_errors(tmp_path, sphere_file):
     bad.write_text("{not json")
     r = run_cli("run", "--session", bad)
     assert r.returncode == 2 and "not valid JSON" in r.stderr
-    save_session(tmp_path / "s.json", Session.for_run(sphere_file, noise_level=0.5,
-                                                      methods=[MethodSpec("none")]))
+    s = Session.for_run(sphere_file, noise_level=0.5, methods=[MethodSpec("none")])
+    s.packages.pop("carpal-denoise-commit", None)  # others may commit meanwhile: no warning line
+    save_session(tmp_path / "s.json", s)
     r = run_cli("run", sphere_file, "--session", tmp_path / "s.json")
     assert r.returncode == 2 and "remove INPUT" in r.stderr
     r = run_cli("run", "--session", tmp_path / "s.json", "--method", "ours")

@@ -8,13 +8,17 @@ one after a short pause; editing the noise restarts everything.
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
 import sys
+import tempfile
 import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from PySide6.QtCore import QSettings, Qt, QTimer, Signal
+from PySide6.QtCore import QProcess, QSettings, Qt, QTimer, Signal
 from PySide6.QtGui import QAction, QActionGroup, QKeySequence
 from PySide6.QtWidgets import (
     QDockWidget,
@@ -49,7 +53,6 @@ from .table import COLUMNS, MetricTable, MetricTableModel
 from .views import STANDARD_VIEWS, ComparisonGrid
 from .workers import (
     JobRunner,
-    figure_numerics_job,
     load_job,
     noise_job,
     slot_args,
@@ -148,7 +151,7 @@ class MainWindow(QMainWindow):
         self._t_start = time.perf_counter()
         self._load_as_scan = False
         self._session_check: list[dict] | None = None
-        self._figures_dir: Path | None = None
+        self.figure_process = None  # QProcess of the Figures menu
         self.tuned_results: dict = {}  # slot key -> TuneResult applied
         from denoise.tune import DEFAULT_BUDGET
 
@@ -438,8 +441,6 @@ class MainWindow(QMainWindow):
             self._slot_done(key[5:], value)
         elif key.startswith("tune:"):
             self._tune_done(key[5:], value)
-        elif key == "figures":
-            self._draw_figures(value)
         self._update_progress()
 
     def _job_failed(self, key: str, message: str) -> None:
@@ -650,6 +651,7 @@ class MainWindow(QMainWindow):
         """Stop every running job; unfinished views keep the noisy mesh."""
         live = self.runner.live_keys()
         self.runner.cancel_all()
+        self.stop_figures()
         for key in live:
             if key.startswith("tune:"):
                 self.method_panels[key[5:]].show_tuned("tuning stopped")
@@ -662,7 +664,8 @@ class MainWindow(QMainWindow):
 
     def _update_progress(self) -> None:
         """Enable Cancel now; redraw the progress bar within PROGRESS_MS."""
-        self.cancel_button.setEnabled(bool(self.runner.live_keys()))
+        self.cancel_button.setEnabled(bool(self.runner.live_keys())
+                                      or self.figure_process is not None)
         for key, panel in self.method_panels.items():
             running = self.runner.is_live(f"tune:{key}")
             if running == (panel.tune_button.text() != "Tune"):
@@ -675,7 +678,7 @@ class MainWindow(QMainWindow):
 
     def _refresh_progress_bar(self) -> None:
         live = self.runner.live_keys()
-        self.cancel_button.setEnabled(bool(live))
+        self.cancel_button.setEnabled(bool(live) or self.figure_process is not None)
         if not live:
             self._fractions.clear()
             value, text = (100 if self.state.finished() else 0), "idle"
@@ -871,11 +874,15 @@ class MainWindow(QMainWindow):
     def make_figures(self, folder, *, laplacian: bool = True) -> None:
         """Write the paper's figures of the results shown into ``folder``.
 
-        The numerics (Laplacian, eigenvectors, inset region) run in a worker; the
-        drawing (:mod:`denoise.figures`, matplotlib and an off-screen VTK window) runs
-        on the GUI thread afterwards, the only thread that touches VTK.
-        :attr:`figures_written` reports the files.
+        :func:`denoise.figures.make_figures` runs in a child process
+        (:mod:`app.figure_proc`): it draws with matplotlib and an off-screen VTK window,
+        which may neither block the GUI thread for seconds nor run on a worker thread
+        (only the GUI thread touches VTK here).  Its progress lines go to the status bar;
+        *Cancel* or closing the window stops it.  :attr:`figures_written` reports the
+        files.
         """
+        from .figure_proc import write_input
+
         st = self.state
         folder = Path(folder)
         if not folder.is_dir():
@@ -885,41 +892,62 @@ class MainWindow(QMainWindow):
         results = self.figure_results()
         if not results:
             raise MeshError("no finished method result to draw yet")
-        from denoise import figures
+        self.stop_figures()
+        fd, tmp = tempfile.mkstemp(prefix="carpal-figures-", suffix=".npz")
+        os.close(fd)
+        write_input(tmp, st.case, results, folder.resolve(), laplacian=laplacian)
+        proc = QProcess(self)
+        proc.setProgram(sys.executable)
+        proc.setArguments(["-m", "app.figure_proc", tmp])
+        proc.setWorkingDirectory(str(Path(__file__).resolve().parents[1]))
+        proc.setProperty("input", tmp)
+        self._figure_out: list[str] = []
+        proc.readyReadStandardOutput.connect(lambda: self._figure_output(proc))
+        proc.finished.connect(lambda code, _status: self._figures_done(proc, code))
+        self.figure_process = proc
+        self.status_label.setText("figures: starting…")
+        proc.start()
+        self.cancel_button.setEnabled(True)
 
-        self._figures_dir = folder
-        self._figure_inputs = (st.case, results, laplacian)
-        self.status_label.setText("figures: computing the Laplacian and the inset…")
-        self.runner.start("figures", figure_numerics_job, st.case, results, laplacian,
-                          tuple(figures.EIGENVECTORS), priority=5)
+    def _figure_output(self, proc) -> None:
+        text = bytes(proc.readAllStandardOutput()).decode(errors="replace")
+        for line in text.splitlines():
+            if line.strip():
+                self._figure_out.append(line)
+                if not line.startswith("written "):
+                    self.status_label.setText(f"figures: {line}")
+
+    def _figures_done(self, proc, code: int) -> None:
+        self._figure_output(proc)
+        err = bytes(proc.readAllStandardError()).decode(errors="replace").strip()
+        tmp = proc.property("input")
+        if tmp:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp)
+        if proc is self.figure_process:
+            self.figure_process = None
+        proc.deleteLater()
+        if self._closing or proc.property("stopped"):
+            return
+        done = [ln for ln in self._figure_out if ln.startswith("written ")]
+        if code != 0 or not done:
+            lines = [ln for ln in err.splitlines() if ln.startswith("error:")] or err.splitlines()[-1:]
+            self.show_error("figures failed: " + (lines[-1] if lines else f"exit status {code}")
+                            + (f"\n{err}" if err else ""))
+            return
+        written = {k: Path(v) for k, v in json.loads(done[-1][len("written "):]).items()}
+        folder = next(iter(written.values())).parent
+        self.status_label.setText(f"wrote {len(written)} figures into {folder}")
+        self.figures_written.emit(written)
         self._update_progress()
 
-    def _draw_figures(self, numerics: dict) -> None:
-        from denoise import figures
-
-        case, results, laplacian = self._figure_inputs
-        out, model = self._figures_dir, case.model
-        base = case.clean if case.has_truth else case.noisy
-        self.setCursor(Qt.CursorShape.WaitCursor)
-        try:
-            written = {}
-            if laplacian:
-                written["fig1"] = figures.figure_sparsity(
-                    numerics["L"], out / f"fig1_laplacian_sparsity_{model}.png",
-                    title=f"{model}: L = I - W of ours (paper preset)")
-                written["fig3"] = figures.figure_eigenvectors(
-                    base, case.F, numerics["vectors"], numerics["active"],
-                    out / f"fig3_eigenvectors_{model}.png", which=figures.EIGENVECTORS,
-                    title=f"{model}: eigenvectors of L (ours, paper)")
-            written.update(figures.make_figures(case, out, results=results,
-                                                inset=numerics["inset"], laplacian=False))
-        except (MeshError, OSError) as exc:
-            self.show_error(f"figures: {exc}")
-            return
-        finally:
-            self.unsetCursor()
-        self.status_label.setText(f"wrote {len(written)} figures into {out}")
-        self.figures_written.emit(written)
+    def stop_figures(self) -> None:
+        """Stop a running Figures process (its partial files are never renamed into place)."""
+        proc = getattr(self, "figure_process", None)
+        if proc is not None:
+            proc.setProperty("stopped", True)
+            proc.kill()
+            proc.waitForFinished(3000)
 
     def figures_dialog(self, laplacian: bool = True) -> None:
         folder = QFileDialog.getExistingDirectory(self, "Write the figures into")
@@ -1064,6 +1092,7 @@ class MainWindow(QMainWindow):
         self._progress_timer.stop()
         try:
             self.runner.cancel_all()
+            self.stop_figures()
             if not self.runner.wait(10000):
                 print("warning: a method did not stop within 10 s", file=sys.stderr)
         finally:

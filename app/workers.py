@@ -33,7 +33,7 @@ from .state import (
     preview,
 )
 
-__all__ = ["JobRunner", "figure_numerics_job", "load_job", "noise_job", "slot_job", "tune_job"]
+__all__ = ["JobRunner", "load_job", "noise_job", "slot_job", "tune_job"]
 
 
 def load_job(path) -> MeshData:
@@ -86,24 +86,6 @@ def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
         return (yield from gen)
     finally:
         gen.close()
-
-
-def figure_numerics_job(case: Case, results: dict, laplacian: bool, which) -> dict:
-    """The numerics of the figures (no drawing): Laplacian, eigenvectors, inset region.
-
-    Returns a dict with ``L``, ``active``, ``vectors`` (when ``laplacian``) and
-    ``inset`` (centre, radius), computed with :mod:`denoise.figures`' public functions.
-    """
-    from denoise import figures
-
-    base = case.clean if case.has_truth else case.noisy
-    out: dict = {}
-    if laplacian:
-        L, active = figures.normalized_laplacian(base, case.F, topology=case.topology)
-        _, vectors = figures.laplacian_eigenvectors(L, max(which))
-        out.update(L=L, active=active, vectors=vectors)
-    out["inset"] = figures.choose_inset(base, case.F, results)
-    return out
 
 
 def _message(exc: BaseException) -> str:

@@ -171,6 +171,24 @@ def test_figures_menu_writes_the_figures(qtbot, tmp_path, sphere_path):
         with Image.open(p) as im:
             assert im.size[0] > 100 and im.size[1] > 100
     assert win.last_error is None
+    assert win.figure_process is None and not list(Path("/tmp").glob("carpal-figures-*.npz"))
+
+
+def test_closing_stops_the_figures_process(qtbot, tmp_path, sphere_path):
+    import os
+
+    win = window(qtbot, tmp_path, sphere_path, methods="laplacian")
+    out = tmp_path / "figs"
+    out.mkdir()
+    win.make_figures(out)
+    proc = win.figure_process
+    assert proc.waitForStarted(10000)
+    pid = proc.processId()
+    assert win.cancel_button.isEnabled()
+    win.close()
+    with pytest.raises(ProcessLookupError):
+        os.kill(pid, 0)
+    assert not list(out.iterdir())  # nothing half-written
 
 
 # ------------------------------------------------------------------------ bad files
@@ -356,3 +374,19 @@ def test_big_mesh_draws_proxies_while_the_camera_moves(qtbot, tmp_path, sphere_p
     qtbot.waitUntil(lambda: not g.lod_active, timeout=3000)
     assert all(a.GetVisibility() for a in g.actors.values())
     assert not any(a.GetVisibility() for a in g.proxy_actors.values())
+
+
+def test_scan_session_reloads_as_a_scan(qtbot, tmp_path, sphere_path):
+    win = window(qtbot, tmp_path, sphere_path, methods="laplacian", scan=True)
+    path = win.save_session_to(tmp_path / "scan.json")
+    import json
+
+    saved = json.loads(path.read_text())
+    assert saved["noise"]["levels"] == []  # no noise was injected
+    with qtbot.waitSignal(win.all_finished, timeout=60000):
+        win.open_mesh(sphere_path)  # a clean mesh again
+    assert not win.state.scan
+    with qtbot.waitSignal(win.session_checked, timeout=60000) as got:
+        win.load_session_from(path)
+    assert got.args[1] == [] and got.args[0] == 2  # the input row and laplacian
+    assert win.state.scan and win.state.case.clean is None

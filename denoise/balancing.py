@@ -17,12 +17,12 @@ a vertex does (method ``ours`` leaves it in place).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BalanceInfo", "balance", "knight_ruiz", "sinkhorn_knopp", "BALANCERS"]
+__all__ = ["BalanceInfo", "balance", "balance_steps", "knight_ruiz", "sinkhorn_knopp", "BALANCERS"]
 
 
 @dataclass(frozen=True)
@@ -134,6 +134,19 @@ def knight_ruiz(
     ``x * (K x) = 1`` with an inexact inner CG whose tolerance follows the outer
     residual (forcing terms ``eta``), which keeps the total number of products low.
     """
+    return _drive(_knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum))
+
+
+def _drive(gen):
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value
+
+
+def _knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum):
+    """The body of :func:`knight_ruiz`; yields ``None`` after every product with ``K``."""
     x, live, zero_rows = _setup(K, x0, rowsum)
     n = len(x)
     Kx = np.asarray(K @ x).reshape(-1)
@@ -194,6 +207,7 @@ def knight_ruiz(
             rho = _dot(rk, Z)
             if k >= 10 * n + 10:  # cannot happen in exact arithmetic
                 break
+            yield
         x = x * y
         Kx = np.asarray(K @ x).reshape(-1)
         matvecs += 1
@@ -211,6 +225,7 @@ def knight_ruiz(
             callback(x, res)
         if not np.all(np.isfinite(x)):
             raise FloatingPointError("Knight-Ruiz balancing produced non-finite scalings")
+        yield
     return x, BalanceInfo(it, matvecs, res, res <= tol, zero_rows)
 
 
@@ -249,6 +264,11 @@ def sinkhorn_knopp(
     x : numpy.ndarray, shape (n,)
     info : BalanceInfo
     """
+    return _drive(_sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum))
+
+
+def _sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum):
+    """The body of :func:`sinkhorn_knopp`; yields ``None`` after every sweep."""
     x, live, zero_rows = _setup(K, x0, rowsum)
     Kx = np.asarray(K @ x).reshape(-1)
     matvecs = 1 if rowsum is not None else 2
@@ -262,10 +282,12 @@ def sinkhorn_knopp(
         v, _, res = _resid(x, Kx, live)
         if callback is not None:
             callback(x, res)
+        yield
     return x, BalanceInfo(it, matvecs, res, res <= tol, zero_rows)
 
 
 BALANCERS = {"knight-ruiz": knight_ruiz, "sinkhorn": sinkhorn_knopp}
+_STEPS = {"knight-ruiz": _knight_ruiz_steps, "sinkhorn": _sinkhorn_steps}
 
 
 def balance(K, *, method: str = "knight-ruiz", **kwargs) -> tuple[np.ndarray, BalanceInfo]:
@@ -273,3 +295,35 @@ def balance(K, *, method: str = "knight-ruiz", **kwargs) -> tuple[np.ndarray, Ba
     if method not in BALANCERS:
         raise ValueError(f"balancing method must be one of {', '.join(BALANCERS)}, got {method!r}")
     return BALANCERS[method](K, **kwargs)
+
+
+def balance_steps(
+    K,
+    *,
+    method: str = "knight-ruiz",
+    x0: np.ndarray | None = None,
+    tol: float = 1e-10,
+    maxiter: int = 1000,
+    rowsum: np.ndarray | None = None,
+) -> Generator[None, None, tuple[np.ndarray, BalanceInfo]]:
+    """Generator form of :func:`balance`: yields ``None`` between products with ``K``.
+
+    Parameters
+    ----------
+    K : sparse matrix, ndarray or LinearOperator, shape (n, n)
+    method : {'knight-ruiz', 'sinkhorn'}
+    x0, tol, maxiter, rowsum
+        As for :func:`knight_ruiz` and :func:`sinkhorn_knopp`.
+
+    Returns
+    -------
+    x : numpy.ndarray
+    info : BalanceInfo
+        The same as :func:`balance` with the same arguments; a caller that stops
+        iterating simply abandons the run.
+    """
+    if method not in BALANCERS:
+        raise ValueError(f"balancing method must be one of {', '.join(BALANCERS)}, got {method!r}")
+    if method == "knight-ruiz":
+        return (yield from _knight_ruiz_steps(K, x0, tol, maxiter, None, 0.1, 3.0, rowsum))
+    return (yield from _sinkhorn_steps(K, x0, tol, maxiter, None, rowsum))

@@ -107,10 +107,19 @@ class KernelGraph:
     _cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
     def __init__(self, topology: Topology, reorder: bool = False):
+        for _ in self._build(topology, reorder):
+            pass
+
+    def _build(self, topology: Topology, reorder: bool):
+        """Construct in phases; a generator that yields (``None``) between them."""
         self.topology = topology
         self.reorder = bool(reorder)
         self.n_vertices = topology.n_vertices
+        yield
+        _ = topology.edges  # lazily built by the topology: one phase each
+        yield
         valence_all = topology.valence
+        yield
         active = np.flatnonzero(valence_all > 0).astype(np.int64)
         n = len(active)
         self.n = n
@@ -122,6 +131,7 @@ class KernelGraph:
             adj = sp.csr_matrix(adj)
             adj.data = np.ones_like(adj.data, dtype=np.int8)  # data holds edge ids, one is 0
             active = active[reverse_cuthill_mckee(adj, symmetric_mode=True)]
+            yield
         self.active = active
         self.identity = self.all_active and bool(np.array_equal(active, np.arange(n)))
         local = np.full(self.n_vertices, -1, dtype=np.int64)
@@ -129,29 +139,37 @@ class KernelGraph:
         E = local[topology.edges] if len(topology.edges) else np.zeros((0, 2), np.int64)
         if self.reorder and len(E):
             E = np.sort(E, axis=1)
-            E = E[np.lexsort((E[:, 1], E[:, 0]))]
+            E = E[np.argsort(E[:, 0] * n + E[:, 1])]
         self.edges = E
         n_edges = len(E)
         self.n_edges = n_edges
+        yield
 
         # CSR pattern with the diagonal: entries (i, j) for every edge in both
         # directions plus (i, i); "source" says which value each entry holds.
         rows = np.concatenate([E[:, 0], E[:, 1], np.arange(n)])
         cols = np.concatenate([E[:, 1], E[:, 0], np.arange(n)])
         src = np.concatenate([np.arange(n_edges), np.arange(n_edges), np.full(n, n_edges)])
-        order = np.lexsort((cols, rows))
         idt = _index_dtype(max(len(rows), n) + 1)
-        self.rows = rows[order].astype(idt)
-        self.indices = cols[order].astype(idt)
+        # scipy's COO -> CSR is a counting sort by row, then a sort within each row:
+        # much faster than a global sort of the entries (there are no duplicates)
+        P = sp.coo_matrix((src + 1, (rows.astype(idt), cols.astype(idt))), shape=(n, n)).tocsr()
+        P.sort_indices()
+        del rows, cols, src
+        yield
+        self.indices = P.indices.astype(idt, copy=False)
+        self.indptr = P.indptr.astype(idt, copy=False)
         # gather indices are kept as intp: numpy converts any other index dtype to intp
         # on every gather, which costs more than the gather itself
-        self.source = src[order].astype(np.intp)
-        counts = np.bincount(rows, minlength=n)
-        self.indptr = np.concatenate([[0], np.cumsum(counts)]).astype(idt)
+        self.source = (P.data - 1).astype(np.intp)
+        del P
+        counts = np.diff(self.indptr)
+        self.rows = np.repeat(np.arange(n, dtype=idt), counts)
         self.diagonal = np.flatnonzero(self.rows == self.indices)
         self.valence = counts - 1
         self.e0 = np.ascontiguousarray(E[:, 0], dtype=np.intp)
         self.e1 = np.ascontiguousarray(E[:, 1], dtype=np.intp)
+        yield
 
         # 1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17)
         self._rings: list[tuple[np.ndarray, np.ndarray]] = []
@@ -179,12 +197,25 @@ class KernelGraph:
         -------
         KernelGraph
         """
+        gen = cls.for_topology_steps(topology, reorder)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+
+    @classmethod
+    def for_topology_steps(cls, topology: Topology, reorder: bool = False):
+        """Generator form of :meth:`for_topology`: yields ``None`` between the phases of
+        a construction (so that a long one can be stopped) and returns the graph."""
         graphs = cls._cache.get(topology)
         if graphs is None:
             graphs = cls._cache[topology] = {}
         key = bool(reorder)
         if key not in graphs:
-            graphs[key] = cls(topology, reorder=key)
+            graph = cls.__new__(cls)
+            yield from graph._build(topology, key)
+            graphs[key] = graph
         return graphs[key]
 
     # ----------------------------------------------------------------- values

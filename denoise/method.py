@@ -38,7 +38,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from .balancing import BALANCERS, BalanceInfo, balance
+from .balancing import BALANCERS, BalanceInfo, balance_steps
 from .geometry import Topology
 from .kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
 from .mesh import MeshError, as_mesh
@@ -199,14 +199,17 @@ class OursSolver:
 
         Parameters are those of :data:`PARAMS` (missing ones take their defaults).
         Besides one :class:`~denoise.registry.Progress` after every outer iteration
-        (``iteration`` = iterations done), it yields inside a long iteration, after the
-        balancing and between CG iterations, once :attr:`yield_seconds` of work have
-        passed, so that a consumer can stop the run without waiting for a whole
-        iteration.  ``info["records"]`` has one dict per outer iteration: ``h``,
-        ``alpha``, ``beta``, ``sinkhorn_iterations``, ``sinkhorn_matvecs``,
-        ``sinkhorn_residual``, ``sinkhorn_converged``, ``cg_iterations``,
-        ``cg_residual`` (max over x, y, z), ``cg_converged``, ``change`` (max vertex
-        displacement), ``seconds`` and ``cpu_seconds``.
+        (``iteration`` = iterations done), it yields with ``iteration=None`` inside long
+        work -- the first construction of the graph, between the kernel and the
+        balancing, between balancing products, between CG iterations -- whenever
+        :attr:`yield_seconds` have passed since the last yield, so that a consumer can
+        stop the run without waiting for a whole outer iteration.
+
+        ``info["records"]`` has one dict per outer iteration: ``h``, ``alpha``,
+        ``beta``, ``sinkhorn_iterations``, ``sinkhorn_matvecs``, ``sinkhorn_residual``,
+        ``sinkhorn_converged``, ``cg_iterations``, ``cg_residual`` (max over x, y, z),
+        ``cg_converged``, ``change`` (max vertex displacement), ``seconds`` and
+        ``cpu_seconds``.
         """
         p = self._params(params)
         V = np.asarray(V, dtype=np.float64)
@@ -217,14 +220,15 @@ class OursSolver:
         if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:
             yield Progress(1.0, "no edges: nothing to do", 0)
             return out, {"iterations": 0, "records": records}
-        g = self.system_graph
+        clock = [time.perf_counter()]  # time of the last yield, shared with _throttle
+        g = yield from self._throttle(
+            KernelGraph.for_topology_steps(self.topology, reorder=True), clock, 0.0, "setup")
         v = g.restrict_t(V)  # (3, n), rows in the graph's order
         u = v.copy()
         x_prev = None
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
-        last_yield = time.perf_counter()
         for k in range(n_outer):
             t0, c0 = time.perf_counter(), time.process_time()
             first = k % steps_per_round == 0
@@ -232,30 +236,18 @@ class OursSolver:
                 data = data + (v - u)  # residual feedback (extension)
             # rhs: the round's data in every step ('input') or only in its first step
             rhs_src = data if (p["rhs"] == "input" or first) else u
-            ops, Av = self._assemble(g, u, rhs_src, x_prev, p)
+            where = f"outer {k + 1}/{n_outer}"
+            ops, Av = yield from self._throttle(
+                self._assemble_steps(g, u, rhs_src, x_prev, p), clock, k / n_outer, where)
             x_prev = np.where(ops.x > 0, ops.x, 1.0)  # warm start of the next balancing
             binfo = ops.balance_info
             # CG starts at u; when the right-hand side was made from u itself, the
             # initial residual b - A u is already known
             r0 = ops.b - Av if rhs_src is u else None
-            now = time.perf_counter()
-            if now - last_yield >= self.yield_seconds:
-                last_yield = now
-                yield Progress((k + 0.5) / n_outer,
-                               f"outer {k + 1}/{n_outer}: balanced in {binfo.iterations} it", k)
             solve = cg_steps(ops.A, ops.b, u, r0t=r0, rtol=float(p["cg_tol"]),
                              maxiter=int(p["cg_maxiter"]), yield_every=1)
-            while True:
-                try:
-                    cg_it = next(solve)
-                except StopIteration as stop:
-                    u_new, cinfo = stop.value
-                    break
-                now = time.perf_counter()
-                if now - last_yield >= self.yield_seconds:
-                    last_yield = now
-                    yield Progress((k + 0.5) / n_outer,
-                                   f"outer {k + 1}/{n_outer}: CG {cg_it} it", k)
+            u_new, cinfo = yield from self._throttle(solve, clock, (k + 0.5) / n_outer,
+                                                     f"{where}: CG it")
             dU = u_new - u
             dU *= dU
             change = float(np.sqrt(dU.sum(axis=0)).max())
@@ -278,7 +270,7 @@ class OursSolver:
             }
             rec["cpu_seconds"] = time.process_time() - c0
             records.append(rec)
-            last_yield = time.perf_counter()
+            clock[0] = time.perf_counter()
             yield Progress((k + 1) / n_outer,
                            f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
                            f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1)
@@ -317,31 +309,59 @@ class OursSolver:
         p = _checked if _checked is not None else self._params(params)
         ut = np.ascontiguousarray(np.asarray(U, dtype=np.float64).T)
         vt = ut if V is None else np.ascontiguousarray(np.asarray(V, dtype=np.float64).T)
-        ops, _ = self._assemble(self.graph, ut, vt, x0, p)
+        gen = self._assemble_steps(self.graph, ut, vt, x0, p)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                ops, _ = stop.value
+                break
         ops.b = np.ascontiguousarray(ops.b.T)
         return ops
 
+    def _throttle(self, gen, clock, fraction, where):
+        """Run the generator ``gen``; pass on a Progress only when :attr:`yield_seconds`
+        have passed since the last yield (``clock[0]``).  Returns ``gen``'s value."""
+        while True:
+            try:
+                label = next(gen)
+            except StopIteration as stop:
+                return stop.value
+            now = time.perf_counter()
+            if now - clock[0] >= self.yield_seconds:
+                clock[0] = now
+                msg = where if label is None else f"{where}: {label}"
+                if isinstance(label, int):
+                    msg = f"{where} {label}"
+                yield Progress(fraction, msg, None)
+
     @staticmethod
-    def _assemble(g: KernelGraph, ut: np.ndarray, vt: np.ndarray, x0, p) -> tuple[Operators, np.ndarray]:
+    def _assemble_steps(g: KernelGraph, ut: np.ndarray, vt: np.ndarray, x0, p):
         """Operators at ``ut`` with ``b`` from ``vt`` (both ``(3, n)``); also ``A vt``.
 
-        ``b`` of the returned :class:`Operators` is coordinate-major here.
+        A generator that yields a label between the phases and inside the balancing,
+        and returns ``(Operators, A vt)``; ``b`` of the Operators is coordinate-major.
         """
         kd = 1.0 if p["self_loops"] else 0.0
         lengths = g.edge_lengths_t(ut)
+        yield "edge lengths"
         if p["bandwidth"] is not None:
             h = float(p["bandwidth"])
         else:
             h = bandwidth(g, lengths, p["bandwidth_rule"])
         h *= float(p["bandwidth_scale"])
+        yield "bandwidth"
         s = edge_similarity(g, ut.T, h, lengths=lengths, kernel=p["kernel"],
                             normal_sigma=float(p["normal_sigma"]))
         K = g.matrix(g.fill(s, kd))
         # weighted degree without the diagonal, d_i = sum_{j~i} s_ij; K 1 = d + kd
         d = np.bincount(g.e0, s, g.n)
         d += np.bincount(g.e1, s, g.n)
-        x, binfo = balance(K, method=p["balancing"], x0=x0, tol=float(p["sinkhorn_tol"]),
-                           maxiter=int(p["sinkhorn_maxiter"]), rowsum=d + kd)
+        yield "kernel"
+        x, binfo = yield from balance_steps(
+            K, method=p["balancing"], x0=x0, tol=float(p["sinkhorn_tol"]),
+            maxiter=int(p["sinkhorn_maxiter"]), rowsum=d + kd)
+        yield "balanced"
         dead = x <= 0  # rows of K without any weight: those vertices stay in place
         live_d = d[d > 0]
         dmin = float(live_d.min()) if live_d.size else 0.0
@@ -356,6 +376,7 @@ class OursSolver:
         w_diag[dead] = 1.0
         c = alpha + beta
         A = g.matrix(g.fill(w_edges * (-c), (1.0 + c) - c * w_diag))
+        yield "system matrix"
         # b = (I + alpha L) v, with L v = (A v - v) / c, so W itself is never formed
         Av = np.empty_like(vt)
         for j in range(len(vt)):

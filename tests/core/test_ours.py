@@ -363,7 +363,7 @@ def test_registry_run_generator_and_shared_precompute():
     assert KernelGraph.for_topology(topo) is KernelGraph.for_topology(topo)
     gen = m.steps(N, F, preset="paper", topology=topo, outer_iterations=50)
     first = next(gen)
-    while first.iteration == 0:  # a yield inside the first outer iteration (slow machine)
+    while first.iteration is None:  # a yield inside the first outer iteration (slow machine)
         first = next(gen)
     assert first.iteration == 1
     gen.close()  # stopping between steps works
@@ -401,3 +401,73 @@ def test_real_bone_paper_barely_denoises_default_does():
                                topology=topo).Eo_deg for name in ("paper", "default")}
     assert 36.0 < e["paper"] < 39.0  # METHOD.md: about 40 -> 37.5 degrees
     assert e["default"] < 4.5  # docs/ours-default.md: 3.91 over seeds 0-2
+
+
+# ------------------------------------------------- reordering, cancellation points
+def test_reordered_graph_is_a_renumbering():
+    _, N, F = noisy_sphere()
+    topo = Topology(F, len(N))
+    g0 = KernelGraph.for_topology(topo)
+    g1 = KernelGraph.for_topology(topo, reorder=True)
+    assert g1 is KernelGraph.for_topology(topo, reorder=True) and g1 is not g0
+    assert sorted(g1.active) == list(range(len(N))) and not g1.identity
+    assert not np.array_equal(g1.active, np.arange(len(N)))  # it did renumber
+    back = np.sort(g1.active[g1.edges], axis=1)
+    assert {tuple(e) for e in back} == {tuple(e) for e in topo.edges}
+    # same K up to the renumbering
+    ops0 = OursSolver(topology=topo).operators(N, **PAPER)
+    P = sp.csr_matrix((np.ones(len(N)), (np.arange(len(N)), g1.active)), shape=(len(N),) * 2)
+    s1 = np.exp(-g1.edge_lengths(N[g1.active]) ** 2 / (2 * ops0.h**2))
+    K1 = g1.matrix(g1.fill(s1, 1.0))
+    assert abs(P.T @ K1 @ P - ops0.K).max() < 1e-14
+
+
+def test_steps_yield_inside_iterations_without_changing_the_result():
+    _, N, F = noisy_sphere()
+    topo = Topology(F, len(N))
+    U_ref, _ = OursSolver(topology=topo).run(N, **PRESETS["default"])
+    solver = OursSolver(topology=topo)
+    solver.yield_seconds = 0.0  # yield at every opportunity
+    gen = solver.steps(N, **PRESETS["default"])
+    progress = []
+    while True:
+        try:
+            progress.append(next(gen))
+        except StopIteration as stop:
+            U, info = stop.value
+            break
+    n_outer = len(info["records"])
+    inner = [p for p in progress if p.iteration is None]
+    assert [p.iteration for p in progress if p.iteration is not None] == list(range(1, n_outer + 1))
+    # at least: kernel phases, balancing products and CG iterations of every outer iteration
+    assert len(inner) > n_outer * 4
+    assert any("CG it" in p.message for p in inner) and any("balanced" in p.message for p in inner)
+    fractions = [p.fraction for p in progress]
+    assert fractions == sorted(fractions) and fractions[-1] == 1.0
+    np.testing.assert_array_equal(U, U_ref)
+
+
+def test_cg_steps_known_residual_and_yields():
+    from denoise.solve import cg_steps
+
+    rng = np.random.default_rng(RNG_SEED + 9)
+    n = 80
+    M = rng.standard_normal((n, n))
+    A = sp.csr_matrix(M @ M.T / n + np.eye(n))
+    Bt = rng.standard_normal((3, n))
+    X0 = rng.standard_normal((3, n))
+    R0 = Bt - np.stack([A @ x for x in X0])
+    out = {}
+    for key, r0 in (("computed", None), ("given", R0)):
+        gen = cg_steps(A, Bt, X0, r0t=r0, rtol=1e-10, yield_every=2)
+        ticks = []
+        while True:
+            try:
+                ticks.append(next(gen))
+            except StopIteration as stop:
+                out[key] = stop.value
+                break
+        assert ticks == list(range(2, out[key][1].iterations, 2))[: len(ticks)] and ticks
+    np.testing.assert_array_equal(out["computed"][0], out["given"][0])
+    np.testing.assert_allclose(out["given"][0].T, np.linalg.solve(A.toarray(), Bt.T), rtol=1e-7)
+    assert np.array_equal(R0, Bt - np.stack([A @ x for x in X0]))  # r0t not modified

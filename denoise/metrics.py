@@ -75,7 +75,7 @@ class Metrics:
     mean_dist: float
     hausdorff: float
     volume_change: float
-    flipped: int
+    flipped: int | float  # a count; nan without ground truth
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -112,7 +112,7 @@ def compute_metrics(
     Q = mean_quality(U, F)
     nan = float("nan")
     if V_clean is None:
-        return Metrics(nan, nan, Q, nan, nan, nan, 0)
+        return Metrics(nan, nan, Q, nan, nan, nan, nan)
     V = np.asarray(V_clean, dtype=np.float64)
     if V.shape != U.shape:
         raise MeshError(f"clean mesh has shape {V.shape}, result has shape {U.shape}")

@@ -56,7 +56,7 @@ def test_clean_reference_gives_same_numbers(tmp_path, sphere_file):
 def test_no_reference_measures_only_quality(tmp_path, sphere_file):
     main(["run", str(sphere_file), "--method", "none", "--csv", str(tmp_path / "c.csv"), "--quiet"])
     row = list(csv.DictReader((tmp_path / "c.csv").open()))[0]
-    assert row["Eo_deg"] == "" and row["Ef"] == "" and float(row["Q"]) > 0.5
+    assert row["Eo_deg"] == "" and row["Ef"] == "" and row["flipped"] == "" and float(row["Q"]) > 0.5
 
 
 @pytest.mark.parametrize("args, needle", [

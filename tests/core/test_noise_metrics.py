@@ -110,7 +110,7 @@ def test_volume_of_cube_and_no_ground_truth():
     m = compute_metrics(V, V * 2, F)
     assert np.isclose(m.volume_change, 7.0)
     m = compute_metrics(None, V, F)
-    assert np.isnan(m.Eo_deg) and np.isnan(m.Ef) and np.isfinite(m.Q)
+    assert np.isnan(m.Eo_deg) and np.isnan(m.Ef) and np.isnan(m.flipped) and np.isfinite(m.Q)
 
 
 def test_degenerate_faces_give_finite_metrics():

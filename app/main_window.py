@@ -55,6 +55,7 @@ from .workers import (
     JobRunner,
     load_job,
     noise_job,
+    report_job,
     slot_args,
     slot_job,
     tune_job,
@@ -441,6 +442,11 @@ class MainWindow(QMainWindow):
             self._slot_done(key[5:], value)
         elif key.startswith("tune:"):
             self._tune_done(key[5:], value)
+        elif key == "report":
+            mesh, report = value
+            if self.state.mesh is not None and self.state.mesh.F is mesh.F:
+                self.state.mesh = self.state.mesh.with_report(report)
+                self.report_panel.show_report(mesh.model, report.lines())
         self._update_progress()
 
     def _job_failed(self, key: str, message: str) -> None:
@@ -475,9 +481,12 @@ class MainWindow(QMainWindow):
         if mesh.path is not None:
             self._remember(mesh.path)
             self.setWindowTitle(f"carpal-denoise viewer — {mesh.path.name}")
-        rep = mesh.report
-        self.report_panel.show_report(mesh.model, rep.lines())
-        self.status_label.setText(f"{mesh.model}: {rep.vertices} vertices, {rep.faces} faces")
+        if mesh.report is not None:
+            self.report_panel.show_report(mesh.model, mesh.report.lines())
+        else:  # a big mesh: shown first, its report follows from a worker
+            self.report_panel.show_report(mesh.model, ["computing the report…"])
+            self.runner.start("report", report_job, mesh, priority=-100)
+        self.status_label.setText(f"{mesh.model}: {len(mesh.V)} vertices, {len(mesh.F)} faces")
         self._rebuild_views()
         self.grid.render()
         if not self._first_frame_done:
@@ -655,6 +664,8 @@ class MainWindow(QMainWindow):
         for key in live:
             if key.startswith("tune:"):
                 self.method_panels[key[5:]].show_tuned("tuning stopped")
+            if key == "report":
+                self.report_panel.show_report(self.state.mesh.model, ["report cancelled"])
             if key.startswith("slot:"):
                 k = key[5:]
                 self.grid.update_view(k, title=f"{self.state.slot(k).title()} · cancelled")
@@ -688,7 +699,8 @@ class MainWindow(QMainWindow):
                 frac = sum(self._fractions.get(k, 0.0) for k in slots) / len(slots)
                 value, text = int(round(100 * min(max(frac, 0.0), 1.0))), f"{len(slots)} running · %p%"
             else:
-                value, text = 0, ("loading…" if "load" in live else "adding noise…")
+                value, text = 0, ("loading…" if "load" in live else "adding noise…"
+                                  if "noise" in live else "mesh report…")
         # QProgressBar.setValue repaints synchronously, with the GIL held (tens of ms
         # on a software-rendered X server, stalling the workers); with updates off it
         # schedules an ordinary paint instead.

@@ -60,6 +60,8 @@ COLORMAPS = ("viridis", "cividis", "magma", "inferno", "plasma")
 NOISE_MAX = 1.5
 #: Presets that get a view of their own besides ``default`` (the paper's settings).
 EXTRA_PRESETS = ("paper",)
+#: Meshes with more faces are shown before their report (:func:`mesh_report`) is ready.
+REPORT_LATER_FACES = 300_000
 #: Decimals kept of a noise level, so the GUI and the CLI pass the same float.
 NOISE_DECIMALS = 3
 
@@ -78,7 +80,9 @@ class MeshData:
         Clean vertices ``(n, 3)`` and faces ``(m, 3)``.
     topology : Topology
         Shared by every noise draw and method run on this mesh.
-    report : MeshReport
+    report : MeshReport or None
+        ``None`` while it is still being computed (big meshes, see
+        :data:`REPORT_LATER_FACES`); :meth:`with_report` adds it.
     """
 
     path: Path | None
@@ -86,7 +90,13 @@ class MeshData:
     V: np.ndarray
     F: np.ndarray
     topology: Topology
-    report: MeshReport
+    report: MeshReport | None
+
+    def with_report(self, report: MeshReport) -> MeshData:
+        """The same mesh with its report."""
+        from dataclasses import replace
+
+        return replace(self, report=report)
 
 
 def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> MeshData:
@@ -118,7 +128,8 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
         V, F = read_mesh(path)
     V, F = as_mesh(V, F)
     topo = Topology(F, len(V))
-    report = mesh_report(V, F)
+    # The report takes seconds on a million faces: a big mesh is shown first.
+    report = mesh_report(V, F) if len(F) <= REPORT_LATER_FACES else None
     # Fill the topology's caches here (off the GUI thread) rather than in the first run.
     topo.mean_edge_length(V)
     _ = topo.adjacency, topo.edge_face_count

@@ -33,12 +33,19 @@ from .state import (
     preview,
 )
 
-__all__ = ["JobRunner", "load_job", "noise_job", "slot_job", "tune_job"]
+__all__ = ["JobRunner", "load_job", "noise_job", "report_job", "slot_job", "tune_job"]
 
 
 def load_job(path) -> MeshData:
     """Read and prepare a mesh (see :func:`app.state.load_mesh_data`)."""
     return load_mesh_data(path)
+
+
+def report_job(mesh: MeshData) -> tuple:
+    """``(mesh, report)``: the mesh report of a big mesh, computed after it is shown."""
+    from denoise.mesh import mesh_report
+
+    return mesh, mesh_report(mesh.V, mesh.F)
 
 
 def noise_job(mesh: MeshData, noise: NoiseSettings) -> Case:

@@ -204,10 +204,10 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
     t = time.perf_counter()
     win.grid.end_interaction()  # the full meshes again
     settle = 1000 * (time.perf_counter() - t)
-    rep = win.state.mesh.report
+    nv, nf = len(win.state.mesh.V), len(win.state.mesh.F)
     proxy_faces = next(iter(win.grid.proxies.values())).n_cells if win.grid.proxies else 0
     win.close()
-    return {"vertices": rep.vertices, "faces": rep.faces, "load_s": t_loaded - t0,
+    return {"vertices": nv, "faces": nf, "load_s": t_loaded - t0,
             "first_frame_s": marks.get("frame", t_loaded) - t0,
             "noisy_shown_s": t_done - t0, "frame_ms": times, "moving_frame_ms": moving,
             "settle_ms": settle, "proxy_faces": proxy_faces}

@@ -390,3 +390,16 @@ def test_scan_session_reloads_as_a_scan(qtbot, tmp_path, sphere_path):
         win.load_session_from(path)
     assert got.args[1] == [] and got.args[0] == 2  # the input row and laplacian
     assert win.state.scan and win.state.case.clean is None
+
+
+def test_big_mesh_report_follows_the_first_frame(qtbot, tmp_path, sphere_path, monkeypatch):
+    import app.state as state
+
+    monkeypatch.setattr(state, "REPORT_LATER_FACES", 100)  # the sphere counts as big
+    win = window(qtbot, tmp_path, sphere_path, methods="none", wait=False)
+    with qtbot.waitSignal(win.mesh_loaded, timeout=30000):
+        win.open_mesh(sphere_path)
+    assert win.state.mesh.report is None  # shown before its report
+    qtbot.waitUntil(lambda: win.state.mesh.report is not None, timeout=30000)
+    assert win.state.mesh.report.vertices == 642
+    assert "642" in win.report_panel.text.toPlainText()

@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("mesh", nargs="?", metavar="MESH",
                    help="clean mesh (ply, stl, obj, off, vtk, vtp); default: the embedded bone")
+    p.add_argument("--scan", action="store_true",
+                   help="MESH is a real noisy scan: no noise is injected and there is no "
+                        "ground truth (displacement from the input and Q only)")
     p.add_argument("--noise", type=float, default=0.5, metavar="L",
                    help=f"noise level in mean edge lengths, 0..{NOISE_MAX} (default: 0.5)")
     p.add_argument("--noise-model", default="normal", choices=list(NOISE_MODELS),
@@ -72,7 +75,7 @@ def _options(args, parser):
         color=args.color, screenshot=Path(args.screenshot) if args.screenshot else None,
         metrics_csv=Path(args.metrics_csv) if args.metrics_csv else None,
         exit_after_export=args.exit_after_export, scale=args.scale, transparent=args.transparent,
-        size=(w, h), quit_after_first_frame=args.quit_after_first_frame,
+        size=(w, h), quit_after_first_frame=args.quit_after_first_frame, scan=args.scan,
     )
 
 

@@ -88,6 +88,7 @@ class ViewerOptions:
     transparent: bool = False
     size: tuple[int, int] = (1600, 1000)
     quit_after_first_frame: bool = False
+    scan: bool = False  # MESH is a real noisy scan (no ground truth)
 
 
 class MainWindow(QMainWindow):
@@ -198,7 +199,7 @@ class MainWindow(QMainWindow):
         self._progress_timer.setInterval(PROGRESS_MS)
         self._progress_timer.timeout.connect(self._refresh_progress_bar)
         if start:
-            QTimer.singleShot(0, lambda: self.open_mesh(self.options.mesh))
+            QTimer.singleShot(0, lambda: self.open_mesh(self.options.mesh, scan=self.options.scan))
 
     # ================================================================== building
     def _build_docks(self) -> None:
@@ -529,6 +530,7 @@ class MainWindow(QMainWindow):
         self._exported = False
         self.runner.cancel_all("slot:")
         self.table_model.clear_result()
+        self.runner.cancel_all("tune:")  # a search on the old input would be stale
         if st.scan:  # the scan is the input: nothing to compute
             self._case_ready(make_scan_case(st.mesh))
             return

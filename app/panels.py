@@ -399,7 +399,9 @@ class ColorPanel(QGroupBox):
         self.mode = QComboBox(self)
         for key in TRUTH_MODES:
             self.mode.addItem(COLOR_MODES[key] or "shaded", key)
+        self._wanted: str | None = None  # asked for by set_mode, maybe not offered yet
         self.mode.currentIndexChanged.connect(self.changed)
+        self.mode.activated.connect(lambda _i: setattr(self, "_wanted", self.mode_key()))
         form.addRow("colour", self.mode)
         self.cmap = QComboBox(self)
         self.cmap.addItems(list(COLORMAPS))
@@ -432,6 +434,8 @@ class ColorPanel(QGroupBox):
         return self.mode.currentData()
 
     def set_mode(self, key: str) -> None:
+        """Select colouring ``key``; one not offered now is selected once it is."""
+        self._wanted = key
         i = self.mode.findData(key)
         if i >= 0:
             self.mode.setCurrentIndex(i)
@@ -448,7 +452,7 @@ class ColorPanel(QGroupBox):
         keys = list(keys)
         if keys == self.modes():
             return
-        current = self.mode_key()
+        current = self._wanted if self._wanted in keys else self.mode_key()
         self.mode.blockSignals(True)
         self.mode.clear()
         for key in keys:

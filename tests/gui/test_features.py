@@ -403,3 +403,26 @@ def test_big_mesh_report_follows_the_first_frame(qtbot, tmp_path, sphere_path, m
     qtbot.waitUntil(lambda: win.state.mesh.report is not None, timeout=30000)
     assert win.state.mesh.report.vertices == 642
     assert "642" in win.report_panel.text.toPlainText()
+
+
+def test_script_mode_scan(tmp_path, sphere_path):
+    """``view MESH --scan … --exit-after-export``: Q measured, nothing against a clean mesh."""
+    import csv
+    import subprocess
+    import sys
+
+    table = tmp_path / "scan.csv"
+    proc = subprocess.run(
+        [sys.executable, "-m", "app", str(sphere_path), "--scan", "--methods", "laplacian",
+         "--color", "displacement", "--metrics-csv", str(table), "--exit-after-export",
+         "--size", "700x450"],
+        cwd=Path(__file__).resolve().parents[2], capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    with open(table, newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["method"] for r in rows] == ["none", "laplacian"]
+    for r in rows:
+        assert r["noise_level"] == "" and r["seed"] == ""
+        assert r["Eo_deg"] == "" and r["Ef"] == "" and r["hausdorff"] == ""
+        assert float(r["Q"]) > 0

@@ -14,11 +14,14 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import face_neighbourhood, unit_rows
+from baselines._common import unit_rows
 from denoise.geometry import Topology
 
 __all__ = [
     "FacePairs",
+    "chunk_rows",
+    "row_chunks",
+    "vertex_ring",
     "PatchStructure",
     "cotangent_weights",
     "edge_face_pairs",
@@ -64,6 +67,42 @@ def tukey(x: np.ndarray, sigma: float) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- patches
+# Pairs of faces per chunk of the per-pair computations (weights, gathers): bounds
+# their float temporaries to a few tens of MB whatever the size of the mesh.
+_CHUNK = 1 << 20
+
+
+def row_chunks(indptr: np.ndarray, target: int | None = None):
+    """Consecutive row ranges ``(lo, hi)`` of a CSR holding about ``target`` entries each
+    (at least one row per range)."""
+    target = int(_CHUNK if target is None else target)
+    m = len(indptr) - 1
+    lo = 0
+    while lo < m:
+        hi = int(np.searchsorted(indptr, indptr[lo] + target, side="right")) - 1
+        hi = max(lo + 1, min(m, hi))
+        yield lo, hi
+        lo = hi
+
+
+def chunk_rows(indptr: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Row index of every entry of rows ``lo..hi-1`` of a CSR (int32)."""
+    return np.repeat(np.arange(lo, hi, dtype=np.int32), np.diff(indptr[lo : hi + 1]))
+
+
+def vertex_ring(topology: Topology) -> tuple[np.ndarray, np.ndarray, sp.csr_matrix]:
+    """Faces sharing a vertex with each face, itself included: ``(indptr, cols, B)``.
+
+    ``B`` is ``topology.face_adjacency_vertex`` (ones, sorted indices, diagonal
+    included), and ``indptr`` (int64) / ``cols`` (int32) are its pattern, so no second
+    copy of the largest connectivity is made.
+    """
+    B = topology.face_adjacency_vertex
+    if not B.has_sorted_indices:  # pragma: no cover - Topology sorts it
+        B = B.sorted_indices()
+    return B.indptr.astype(np.int64), B.indices.astype(np.int32, copy=False), B
+
+
 @dataclass(frozen=True)
 class PatchStructure:
     """Connectivity behind the guidance patches of guided normal filtering.
@@ -75,22 +114,23 @@ class PatchStructure:
     ----------
     indptr, cols, rows : numpy.ndarray
         CSR of the patches: patch ``j`` is ``cols[indptr[j]:indptr[j + 1]]`` (sorted);
-        ``rows`` repeats ``j`` along it.  The relation is symmetric, so row ``i`` also
-        lists the patches containing face ``i``, the candidates for its guidance.
+        ``rows`` repeats ``j`` along it (int32).  The relation is symmetric, so row ``i``
+        also lists the patches containing face ``i``, the candidates for its guidance.
     ones : scipy.sparse.csr_matrix
-        The same pattern as an ``(m, m)`` matrix of ones (patch sums).
-    blocks : tuple of (faces, members, pair_ids)
+        The same pattern as an ``(m, m)`` matrix of ones (patch sums); this is
+        ``topology.face_adjacency_vertex`` itself.
+    blocks : tuple of (faces, members, pairs)
         The patches grouped by size for the pairwise comparisons.  ``members`` is
-        ``(len(faces), K)``, padded with the patch's own face (a repeat does not change a
-        maximum over pairs).  ``pair_ids`` is ``(len(faces), K(K-1)/2)``: the index in
-        ``face_pairs`` of every pair of members (``len(face_pairs)`` for a pad pair), or
-        ``None`` for large patches, which are compared on the fly.
-    face_pairs : numpy.ndarray, shape (Q, 2)
-        Every pair of distinct faces that share a patch, once.
+        ``(len(faces), K)`` (int32), padded with the patch's own face (a repeat does not
+        change a maximum over pairs).  ``pairs`` is the ``(iu, ju)`` of
+        ``numpy.triu_indices(K, 1)``: the pairs of members compared for every patch of
+        the block, on the fly, or ``None`` for large patches, which are compared with a
+        Gram matrix.
     pairs : numpy.ndarray, shape (P, 2)
         Faces sharing an edge (the "edges" of the normal field).
     inner_indptr, inner_pairs : numpy.ndarray
-        CSR ``(m, P)``: the pairs lying inside each patch (both faces in the patch).
+        CSR ``(m, P)``: the pairs lying inside each patch (both faces in the patch),
+        sorted within a patch; ``inner_pairs`` is int32.
     """
 
     indptr: np.ndarray
@@ -98,14 +138,13 @@ class PatchStructure:
     rows: np.ndarray
     ones: sp.csr_matrix
     blocks: tuple
-    face_pairs: np.ndarray
     pairs: np.ndarray
     inner_indptr: np.ndarray
     inner_pairs: np.ndarray
 
 
-# Patches larger than this are compared with a Gram matrix on the fly instead of
-# through cached pair lists (whose size grows with the square of the patch).
+# Patches larger than this are compared with a Gram matrix (all K x K entries) instead
+# of member pair by member pair.
 _LARGE_PATCH = 40
 
 
@@ -124,64 +163,57 @@ def _blocks(size: np.ndarray) -> list[np.ndarray]:
     return out
 
 
+def _inner_pairs(B: sp.csr_matrix, pairs: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """CSR ``(m, P)`` of the edge pairs inside each patch, built by blocks of pairs."""
+    if not len(pairs):
+        return np.zeros(m + 1, np.int64), np.zeros(0, np.int32)
+    patch, pair = [], []
+    for lo in range(0, len(pairs), _ROWS):
+        hi = min(len(pairs), lo + _ROWS)
+        M = B[pairs[lo:hi, 0]].multiply(B[pairs[lo:hi, 1]]).tocsr()  # (k, m)
+        M.eliminate_zeros()
+        M.sort_indices()
+        patch.append(M.indices.astype(np.int32))
+        pair.append(np.repeat(np.arange(lo, hi, dtype=np.int32), np.diff(M.indptr)))
+        del M
+    patch = np.concatenate(patch)
+    pair = np.concatenate(pair)  # ascending
+    order = np.argsort(patch, kind="stable")  # keeps the pairs ascending in a patch
+    inner_pairs = pair.take(order)
+    del order, pair
+    inner_indptr = np.zeros(m + 1, np.int64)
+    np.cumsum(np.bincount(patch, minlength=m), out=inner_indptr[1:])
+    return inner_indptr, inner_pairs
+
+
 def patch_structure(topology: Topology) -> PatchStructure:
     """The :class:`PatchStructure` of a mesh (built once per topology)."""
 
     def build() -> PatchStructure:
         m = topology.n_faces
-        nb = face_neighbourhood(topology, "vertex", include_self=True)
-        indptr, cols = nb.indptr, nb.cols
+        indptr, cols, B = vertex_ring(topology)
         size = np.diff(indptr)
-        A = sp.csr_matrix((np.ones(len(cols)), cols, indptr), shape=(m, m))
-        # every pair of faces that share a patch: the upper triangle of A @ A, by blocks
-        # of rows to bound the memory on large meshes
-        keys = []
-        for lo in range(0, m, _ROWS):
-            hi = min(m, lo + _ROWS)
-            S = (A[lo:hi] @ A).tocsr()
-            S.sort_indices()
-            r = np.repeat(np.arange(lo, hi, dtype=np.int64), np.diff(S.indptr))
-            c = S.indices.astype(np.int64)
-            up = c > r
-            keys.append(r[up] * m + c[up])
-        keys = np.concatenate(keys) if keys else np.zeros(0, np.int64)  # sorted
-        srow = keys // m
-        scol = keys - srow * m
         blocks = []
         for faces in _blocks(size):
             kmax = int(size[faces].max())
             slot = np.arange(kmax)[None, :] < size[faces][:, None]
             idx = np.minimum(indptr[faces][:, None] + np.arange(kmax)[None, :], len(cols) - 1)
-            members = np.where(slot, cols[idx], faces[:, None])
-            pair_ids = None
+            members = np.where(slot, cols[idx], faces[:, None]).astype(np.int32)
+            del slot, idx
+            tri = None
             if kmax <= _LARGE_PATCH:
-                iu, ju = np.triu_indices(kmax, 1)
-                a, b = members[:, iu], members[:, ju]
-                key = np.minimum(a, b) * m + np.maximum(a, b)
-                pos = np.minimum(np.searchsorted(keys, key), max(0, len(keys) - 1))
-                # int32 halves the largest cached array (pairs number far below 2**31)
-                pair_ids = np.where(a != b, pos, len(keys)).astype(np.int32)
-                pair_ids.setflags(write=False)
+                tri = tuple(np.triu_indices(kmax, 1))
+                for arr in tri:
+                    arr.setflags(write=False)
             members.setflags(write=False)
-            blocks.append((faces, members, pair_ids))
-        face_pairs = np.stack([srow, scol], axis=1).astype(np.int32)
-        del srow, scol, keys
+            blocks.append((faces, members, tri))
         pairs = topology.face_adjacency_edge
-        if len(pairs):
-            inner = A[pairs[:, 0]].multiply(A[pairs[:, 1]]).T.tocsr()  # (m, P)
-            inner.sort_indices()
-            inner_indptr = inner.indptr.astype(np.int64)
-            inner_pairs = inner.indices.astype(np.int64)
-        else:
-            inner_indptr = np.zeros(m + 1, np.int64)
-            inner_pairs = np.zeros(0, np.int64)
-        for arr in (face_pairs, inner_indptr, inner_pairs):
+        inner_indptr, inner_pairs = _inner_pairs(B, pairs, m)
+        for arr in (cols, indptr, inner_indptr, inner_pairs):
             arr.setflags(write=False)
-        rows = np.repeat(np.arange(m, dtype=np.int64), size)
+        rows = chunk_rows(indptr, 0, m)
         rows.setflags(write=False)
-        return PatchStructure(
-            indptr, cols, rows, A, tuple(blocks), face_pairs, pairs, inner_indptr, inner_pairs
-        )
+        return PatchStructure(indptr, cols, rows, B, tuple(blocks), pairs, inner_indptr, inner_pairs)
 
     return _cached(topology, "patches", build)
 
@@ -196,6 +228,15 @@ def _segment_max(values: np.ndarray, indptr: np.ndarray, empty: float = 0.0) -> 
     return out
 
 
+def _segment_sum(values: np.ndarray, indptr: np.ndarray) -> np.ndarray:
+    """Sum of ``values[indptr[i]:indptr[i+1]]`` per row (0 for empty rows)."""
+    out = np.zeros(len(indptr) - 1)
+    full = np.diff(indptr) > 0
+    if len(values) and full.any():
+        out[full] = np.add.reduceat(values, indptr[:-1][full])
+    return out
+
+
 def patch_consistency(N: np.ndarray, ps: PatchStructure, eps: float = 1e-9) -> np.ndarray:
     """Consistency ``H = D * R`` of every patch (Zhang et al. 2015, Eqs. 3-5).
 
@@ -203,6 +244,8 @@ def patch_consistency(N: np.ndarray, ps: PatchStructure, eps: float = 1e-9) -> n
     patch; ``R = max_e phi(e) / (eps + sum_e phi(e))`` over the edges inside the patch,
     with ``phi(e) = ||n_f - n_g||`` across the edge.  Lower is more consistent.  A patch
     with no inner edge gets ``R = 0``.
+
+    Computed by blocks of patches: no array over all the pairs of a patch is kept.
 
     Parameters
     ----------
@@ -219,14 +262,16 @@ def patch_consistency(N: np.ndarray, ps: PatchStructure, eps: float = 1e-9) -> n
     # memory traffic of the largest gathers
     N32 = N.astype(np.float32)
     sq = rowdot(N32, N32)
-    fa, fb = ps.face_pairs[:, 0], ps.face_pairs[:, 1]
-    d2 = np.empty(len(fa) + 1, dtype=np.float32)
-    d2[:-1] = sq.take(fa) + sq.take(fb) - 2.0 * rowdot(N32.take(fa, axis=0), N32.take(fb, axis=0))
-    d2[-1] = 0.0
     D2 = np.zeros(m)
-    for faces, members, pair_ids in ps.blocks:
-        if pair_ids is not None:
-            D2[faces] = d2.take(pair_ids).max(axis=1) if pair_ids.shape[1] else 0.0
+    for faces, members, tri in ps.blocks:
+        if tri is not None:
+            if not len(tri[0]):
+                continue
+            a = members[:, tri[0]].ravel()
+            b = members[:, tri[1]].ravel()
+            d2 = sq.take(a) + sq.take(b) - 2.0 * rowdot(N32.take(a, axis=0), N32.take(b, axis=0))
+            d2[a == b] = 0.0  # pad pairs
+            D2[faces] = d2.reshape(len(faces), -1).max(axis=1)
         else:
             P = N32.take(members, axis=0)
             s = sq.take(members)
@@ -234,30 +279,34 @@ def patch_consistency(N: np.ndarray, ps: PatchStructure, eps: float = 1e-9) -> n
             D2[faces] = G.reshape(len(faces), -1).max(axis=1)
     D = np.sqrt(np.maximum(D2, 0.0))
     D[D2 < 1e-12] = 0.0  # identical normals: exactly consistent
+    total = np.zeros(m)
+    peak = np.zeros(m)
     if len(ps.pairs):
         diff = N.take(ps.pairs[:, 0], axis=0) - N.take(ps.pairs[:, 1], axis=0)
         tv = np.sqrt(rowdot(diff, diff))
-        vals = tv.take(ps.inner_pairs)
-        full = np.diff(ps.inner_indptr) > 0
-        total = np.zeros(m)
-        if len(vals):
-            total[full] = np.add.reduceat(vals, ps.inner_indptr[:-1][full])
-        peak = _segment_max(vals, ps.inner_indptr)
-    else:
-        total = np.zeros(m)
-        peak = np.zeros(m)
+        del diff
+        ip = ps.inner_indptr
+        for lo, hi in row_chunks(ip):
+            vals = tv.take(ps.inner_pairs[ip[lo] : ip[hi]])
+            seg = ip[lo : hi + 1] - ip[lo]
+            total[lo:hi] = _segment_sum(vals, seg)
+            peak[lo:hi] = _segment_max(vals, seg)
     return D * peak / (total + eps)
 
 
 # ------------------------------------------------------------- radius neighbourhood
 @dataclass(frozen=True)
 class FacePairs:
-    """Flat CSR-ordered face pairs ``(rows[k], cols[k])`` with ``indptr`` over rows."""
+    """CSR face pairs: row ``i`` is ``cols[indptr[i]:indptr[i + 1]]`` (``cols`` int32)."""
 
-    rows: np.ndarray
     cols: np.ndarray
     indptr: np.ndarray
     n_faces: int
+
+    @property
+    def rows(self) -> np.ndarray:
+        """Row of every pair (built on demand, not stored)."""
+        return chunk_rows(self.indptr, 0, self.n_faces)
 
     def matrix(self, weights: np.ndarray) -> sp.csr_matrix:
         """The ``(m, m)`` CSR matrix holding ``weights`` on the pairs."""
@@ -287,40 +336,49 @@ def radius_neighbourhood(C: np.ndarray, topology: Topology, radius: float) -> Fa
         Rows sorted, columns sorted within a row.
     """
     m = topology.n_faces
-    nb = face_neighbourhood(topology, "vertex", include_self=False)
-    A = sp.csr_matrix((np.ones(len(nb.cols)), nb.cols, nb.indptr), shape=(m, m))
+    indptr, cols, B = vertex_ring(topology)
     r2 = float(radius) ** 2
     parts = []
+    counts = np.zeros(m, np.int64)
     for lo in range(0, m, _ROWS):
         hi = min(m, lo + _ROWS)
-        parts.append(_radius_rows(C, A, nb, r2, lo, hi))
-    reached = np.concatenate(parts) if parts else np.zeros(0, np.int64)
-    rows = reached // m
-    cols = reached - rows * m
-    indptr = np.zeros(m + 1, np.int64)
-    np.cumsum(np.bincount(rows, minlength=m), out=indptr[1:])
-    return FacePairs(rows, cols, indptr, m)
+        keys = _radius_rows(C, B, indptr, cols, r2, lo, hi)
+        r = keys // m
+        parts.append((keys - r * m).astype(np.int32))
+        counts[lo:hi] = np.bincount(r - lo, minlength=hi - lo)
+        del keys, r
+    out_cols = np.concatenate(parts) if parts else np.zeros(0, np.int32)
+    out_indptr = np.zeros(m + 1, np.int64)
+    np.cumsum(counts, out=out_indptr[1:])
+    return FacePairs(out_cols, out_indptr, m)
 
 
 # Seed faces per block of the radius search (bounds its temporaries to ~100 MB).
 _ROWS = 1 << 16
 
 
-def _radius_rows(C, A, nb, r2, lo, hi) -> np.ndarray:
-    """Sorted keys ``i * m + j`` of the radius neighbourhoods of the faces ``lo..hi-1``."""
-    m = A.shape[0]
+def _radius_rows(C, B, indptr, ring, r2, lo, hi) -> np.ndarray:
+    """Sorted keys ``i * m + j`` of the radius neighbourhoods of the faces ``lo..hi-1``.
+
+    ``B`` is the vertex adjacency of the faces (diagonal included), ``indptr`` and
+    ``ring`` its pattern."""
+    m = B.shape[0]
     ids = np.arange(lo, hi, dtype=np.int64)
-    a, b = nb.indptr[lo], nb.indptr[hi]
-    rows, cols = nb.rows[a:b], nb.cols[a:b]
+    a, b = indptr[lo], indptr[hi]
+    rows = chunk_rows(indptr, lo, hi).astype(np.int64)
+    cols = ring[a:b].astype(np.int64)
+    off = rows != cols
+    rows, cols = rows[off], cols[off]
     diff = gather(C, rows) - gather(C, cols)
     keep = rowdot(diff, diff) <= r2
     rows, cols = rows[keep], cols[keep]
     reached = np.sort(np.concatenate([ids * m + ids, rows * m + cols]))
     while len(rows):
         frontier = sp.csr_matrix((np.ones(len(rows)), (rows - lo, cols)), shape=(hi - lo, m))
-        cand = (frontier @ A).tocoo()
+        cand = (frontier @ B).tocoo()
         r = cand.row.astype(np.int64) + lo
         c = cand.col.astype(np.int64)
+        del cand, frontier
         key = r * m + c
         pos = np.minimum(np.searchsorted(reached, key), len(reached) - 1)
         new = reached[pos] != key

@@ -30,12 +30,14 @@ per run, as in the reference.
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 
-from baselines._common import face_neighbourhood, unit_rows
+from baselines._common import unit_rows
 from baselines._guided import (
     FacePairs,
     VertexUpdate,
     centroids,
+    chunk_rows,
     face_geometry,
     gather,
     mean_edge_centroid_distance,
@@ -43,7 +45,9 @@ from baselines._guided import (
     patch_consistency,
     patch_structure,
     radius_neighbourhood,
+    row_chunks,
     rowdot,
+    vertex_ring,
 )
 from denoise.registry import Method, Param, Progress, register
 
@@ -131,9 +135,11 @@ def iterate(
     if neighbourhood == "geometric":
         nb = radius_neighbourhood(C, topology, radius * base)
     else:
-        t = face_neighbourhood(topology, "vertex", include_self=True)
-        nb = FacePairs(t.rows, t.cols, t.indptr, t.n_faces)
-    rows, cols = nb.rows, nb.cols
+        indptr, ring, _ = vertex_ring(topology)
+        nb = FacePairs(ring, indptr, topology.n_faces)
+    del C
+    cols, indptr = nb.cols, nb.indptr
+    m = topology.n_faces
     yield Progress(0.0, "guided filtering: neighbourhoods ready", 0)
     inv_r = 1.0 / (2.0 * sigma_r**2)
     total = int(normal_iterations)
@@ -144,19 +150,30 @@ def iterate(
             C, ps.pairs, lambda U=U: mean_edge_length(U, topology)
         )
         G = guidance_normals(N, areas, topology)
-        # weights in single precision (they are smooth kernels; the sums stay double)
+        # weights in single precision (they are smooth kernels; the sums stay double),
+        # by chunks of rows so that no per-pair array spans the whole neighbourhood
         C32, G32 = C.astype(np.float32), G.astype(np.float32)
-        dc = gather(C32, rows) - gather(C32, cols)
-        dg = gather(G32, rows) - gather(G32, cols)
-        expo = rowdot(dc, dc) * np.float32(-1.0 / (2.0 * s_abs**2)) - rowdot(dg, dg) * np.float32(inv_r)
-        w = areas.take(cols) * np.exp(expo.astype(np.float64))
-        filtered = unit_rows(nb.matrix(w) @ N)
+        del G
+        inv_s = np.float32(-1.0 / (2.0 * s_abs**2))
+        filtered = np.empty_like(N)
+        for lo, hi in row_chunks(indptr):
+            a, b = indptr[lo], indptr[hi]
+            r, c = chunk_rows(indptr, lo, hi), cols[a:b]
+            dc = gather(C32, r) - gather(C32, c)
+            dg = gather(G32, r) - gather(G32, c)
+            expo = rowdot(dc, dc) * inv_s - rowdot(dg, dg) * np.float32(inv_r)
+            del dc, dg
+            w = areas.take(c) * np.exp(expo.astype(np.float64))
+            W = sp.csr_matrix((w, c, indptr[lo : hi + 1] - a), shape=(hi - lo, m))
+            filtered[lo:hi] = W @ N
+        del C32, G32
+        filtered = unit_rows(filtered)
         U = VertexUpdate(F, filtered, topology=topology).run(U, vertex_iterations)
         yield Progress((k + 1) / total, f"guided filtering {k + 1}/{total}", k + 1)
     info = {
         "iterations": total,
         "radius": float(radius * base) if neighbourhood == "geometric" else None,
-        "neighbours": float(len(rows) / max(1, topology.n_faces)),
+        "neighbours": float(len(cols) / max(1, topology.n_faces)),
         "sigma_s": float(s_abs),
     }
     return U, info

@@ -45,16 +45,19 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import face_neighbourhood, unit_rows
+from baselines._common import unit_rows
 from baselines._guided import (
     VertexUpdate,
+    chunk_rows,
     edge_face_pairs,
     face_geometry,
     gather,
     mean_edge_centroid_distance,
     mean_edge_length,
+    row_chunks,
     rowdot,
     tukey,
+    vertex_ring,
 )
 from denoise.registry import Method, Param, Progress, register
 
@@ -81,18 +84,29 @@ def filter_normals(U, F, *, topology, sigma_s, passes):
     areas : numpy.ndarray, shape (m,)
     """
     m = topology.n_faces
-    nb = face_neighbourhood(topology, "vertex", include_self=True)
-    rows, cols = nb.rows, nb.cols
+    indptr, cols, _ = vertex_ring(topology)
     N, areas, C = face_geometry(U, F)
     sc = mean_edge_centroid_distance(
         C, topology.face_adjacency_edge, lambda: mean_edge_length(U, topology)
     )
-    dc = gather(C, rows) - gather(C, cols)
-    base = areas.take(cols) * np.exp(rowdot(dc, dc) * (-0.5 / sc**2))
+    # per-pair work by chunks of rows: no float temporary spans all the pairs
+    chunks = list(row_chunks(indptr))
+    base = np.empty(len(cols))
+    for lo, hi in chunks:
+        a, b = indptr[lo], indptr[hi]
+        dc = gather(C, chunk_rows(indptr, lo, hi)) - gather(C, cols[a:b])
+        base[a:b] = areas.take(cols[a:b]) * np.exp(rowdot(dc, dc) * (-0.5 / sc**2))
+    del C, dc
     for _ in range(int(passes)):
-        dn = gather(N, rows) - gather(N, cols)
-        w = base * tukey(np.sqrt(rowdot(dn, dn)), sigma_s)
-        N = unit_rows(sp.csr_matrix((w, cols, nb.indptr), shape=(m, m)) @ N)
+        out = np.empty_like(N)
+        for lo, hi in chunks:
+            a, b = indptr[lo], indptr[hi]
+            c = cols[a:b]
+            dn = gather(N, chunk_rows(indptr, lo, hi)) - gather(N, c)
+            w = base[a:b] * tukey(np.sqrt(rowdot(dn, dn)), sigma_s)
+            W = sp.csr_matrix((w, c, indptr[lo : hi + 1] - a), shape=(hi - lo, m))
+            out[lo:hi] = W @ N
+        N = unit_rows(out)
     return N, areas
 
 

@@ -278,7 +278,7 @@ def test_vertex_normals_helper_sanity():
 
 
 def test_blocked_builds_equal_single_block(monkeypatch):
-    # the radius search and the patch pairs are built in blocks of rows on large
+    # the radius search and the inner-edge lists are built in blocks of rows on large
     # meshes; tiny blocks must give the same structures as one block
     V, F = icosphere(2)
     V = add_noise(V, F, 0.5, seed=11)
@@ -288,10 +288,34 @@ def test_blocked_builds_equal_single_block(monkeypatch):
     monkeypatch.setattr(_guided, "_ROWS", 7)
     many_nb = _guided.radius_neighbourhood(C, Topology(F, len(V)), 0.3)
     many_ps = _guided.patch_structure(Topology(F, len(V)))
+    np.testing.assert_array_equal(one_nb.indptr, many_nb.indptr)
     np.testing.assert_array_equal(one_nb.rows, many_nb.rows)
     np.testing.assert_array_equal(one_nb.cols, many_nb.cols)
-    np.testing.assert_array_equal(one_ps.face_pairs, many_ps.face_pairs)
+    np.testing.assert_array_equal(one_ps.inner_indptr, many_ps.inner_indptr)
+    np.testing.assert_array_equal(one_ps.inner_pairs, many_ps.inner_pairs)
     N = face_normals(V, F)
     np.testing.assert_array_equal(
         _guided.patch_consistency(N, one_ps), _guided.patch_consistency(N, many_ps)
     )
+
+
+def test_row_chunks_cover_every_row_once():
+    indptr = np.array([0, 0, 5, 6, 6, 20, 21, 30])
+    for target in (1, 3, 7, 100):
+        got = list(_guided.row_chunks(indptr, target))
+        assert got[0][0] == 0 and got[-1][1] == 7
+        assert all(a[1] == b[0] and a[0] < a[1] for a, b in zip(got, got[1:], strict=False))
+        assert all(indptr[hi] - indptr[lo] <= target or hi == lo + 1 for lo, hi in got)
+
+
+@pytest.mark.parametrize("name", ("gnf", "rmd"))
+def test_chunked_pair_work_equals_one_chunk(name, monkeypatch):
+    # gnf and rmd compute their per-pair weights by chunks of rows (bounded memory on
+    # large meshes); chunks of a few pairs must give the very same result as one chunk
+    V, F = icosphere(2)
+    Vn = add_noise(V, F, 0.5, seed=12)
+    one = _run(name, Vn, F, normal_iterations=3).U
+    monkeypatch.setattr(_guided, "_CHUNK", 5)
+    monkeypatch.setattr(_guided, "_BLOCK", 50)
+    many = _run(name, Vn, F, normal_iterations=3).U
+    np.testing.assert_array_equal(one, many)

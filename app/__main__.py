@@ -85,6 +85,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     os.environ.setdefault("VTK_SILENCE_GET_VOID_POINTER_WARNINGS", "1")
     from denoise.mesh import MeshError
+    from denoise.runtime import limit_blas_threads
+
+    limit_blas_threads()  # the same reduction order as `carpal-denoise run`
 
     try:
         options = _options(args, parser)

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from .mesh import MeshError
+from .runtime import limit_blas_threads
 
 __all__ = ["main"]
 
@@ -470,24 +471,6 @@ def _silence_vtk() -> None:
     os.environ.setdefault("VTK_SILENCE_GET_VOID_POINTER_WARNINGS", "1")
 
 
-def _limit_blas_threads() -> None:
-    """One BLAS thread unless the user chose otherwise.
-
-    The methods' hot loops are sparse products and vector updates on at most a few
-    million numbers, where OpenBLAS threads gain nothing; with several methods running
-    at once (viewer workers, bench processes) they oversubscribe the cores, and on the
-    2-core test machine made scipy's ``cg`` take seconds instead of 0.06 s.  The
-    environment variable reaches worker processes; threadpoolctl sets this process.
-    """
-    n = os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    try:
-        from threadpoolctl import threadpool_limits
-
-        threadpool_limits(int(n), user_api="blas")
-    except (ImportError, ValueError):
-        pass
-
-
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
     print(f"warning: {message}", file=sys.stderr)
 
@@ -496,7 +479,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
     _silence_vtk()
-    _limit_blas_threads()
+    limit_blas_threads()
     parser = build_parser()
     try:
         if argv and argv[0] == "view":

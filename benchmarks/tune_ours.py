@@ -3,12 +3,14 @@
 Usage::
 
     python benchmarks/tune_ours.py search [--out benchmarks/out/tune_search.csv]
-    python benchmarks/tune_ours.py eval   [--out benchmarks/out/tune_eval.csv]
+    python benchmarks/tune_ours.py stage2 [--extra "{...}" ...]
+    python benchmarks/tune_ours.py eval   [--out benchmarks/out/tune_eval.csv] [--bones-only]
 
 ``search`` runs a grid of settings on the CT bones (scaphoid, lunate, capitate,
 pisiform of ``ControlSample1_R``) at noise 0.5 and 0.7 (``model='normal'``) with the
 **tuning seed 100** only, and prints the settings ranked by the mean face-normal error
-``Eo`` over the 8 (bone, level) cases.  ``eval`` runs a few named settings (the
+``Eo`` over the 8 (bone, level) cases.  ``stage2`` runs, on the same seed, the
+variations around ``default`` listed in :func:`stage2_space`.  ``eval`` runs a few named settings (the
 ``paper`` and ``default`` presets and the runners-up) on the **evaluation seeds
 0, 1, 2**, on the bones and on the CAD models, and prints per-bone tables.  The
 results behind ``docs/ours-default.md`` come from these two commands.
@@ -94,6 +96,49 @@ def refine_space(best: dict):
     return grid
 
 
+def stage2_space():
+    """Stage 2 (this session): the kernel, alpha, self-loop and round variations around
+    the ``default`` preset that the first search did not reach."""
+    from denoise.method import PRESETS
+
+    d = {k: PRESETS["default"][k] for k in ("rhs", "alpha", "beta", "outer_iterations",
+                                            "feedback_rounds")}
+    grid = [dict(d)]
+    for rule, scale in (("mean-edge", 2.0), ("mean-edge", 4.0), ("mean", 4.0),
+                        ("mean", 16.0), ("median", 4.0)):
+        grid.append({**d, "bandwidth_rule": rule, "bandwidth_scale": scale})
+    for alpha in (0.1, 0.5, 1.0, None):
+        grid.append({**d, "alpha": alpha})
+    grid.append({**d, "self_loops": False})
+    for sigma in (0.15, 0.2, 0.3, 0.45):
+        grid.append({**d, "kernel": "position-normal", "normal_sigma": sigma})
+    for rounds, beta, steps in ((1, 3, 6), (3, 3, 6), (3, 4, 6), (3, 6, 4), (4, 6, 4),
+                                (3, 3, 8), (4, 4, 6), (5, 6, 4), (3, 8, 3)):
+        grid.append({**d, "feedback_rounds": rounds, "beta": float(beta),
+                     "outer_iterations": steps})
+    return grid
+
+
+def stage2(args) -> int:
+    data = cases([DATA / "bones" / f"ControlSample1_R_{b}.ply" for b in BONES], (TUNE_SEED,))
+    grid = stage2_space()
+    for extra in args.extra or []:
+        from denoise.method import PRESETS
+
+        grid.append({**PRESETS["default"], **eval(extra, {"None": None})})  # noqa: S307
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with out.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["stage", "params", "mesh", "level", "seed", "Eo_deg", "seconds"])
+        ranked = run_grid(grid, data, writer, "stage2b")
+    print(f"\n## stage 2b: {len(ranked)} settings (tuning seed {TUNE_SEED}, mean over 4 bones)")
+    print("| mean Eo | Eo@0.5 | Eo@0.7 | s/run | settings |\n|---|---|---|---|---|")
+    for mean, m05, m07, sec, params in ranked:
+        print(f"| {mean:.3f} | {m05:.3f} | {m07:.3f} | {sec:.2f} | {key(params)} |")
+    return 0
+
+
 def key(params: dict) -> str:
     return " ".join(f"{k}={v}" for k, v in sorted(params.items()))
 
@@ -146,7 +191,8 @@ def evaluate(args) -> int:
         name, _, text = extra.partition("=")
         named[name] = {**PRESETS["default"], **eval(text, {"None": None})}  # noqa: S307
     paths = [DATA / "bones" / f"ControlSample1_R_{b}.ply" for b in BONES]
-    paths += [DATA / "cad" / c for c in CAD]
+    if not args.bones_only:
+        paths += [DATA / "cad" / c for c in CAD]
     data = cases(paths, EVAL_SEEDS)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -181,13 +227,15 @@ def evaluate(args) -> int:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("stage", choices=("search", "eval"))
+    ap.add_argument("stage", choices=("search", "stage2", "eval"))
     ap.add_argument("--out", default=None)
-    ap.add_argument("--extra", nargs="*", help="eval: more settings as NAME={python dict}")
+    ap.add_argument("--extra", nargs="*",
+                    help="eval: more settings as NAME={python dict}; stage2: more {python dict}")
+    ap.add_argument("--bones-only", action="store_true", help="eval: skip the CAD models")
     args = ap.parse_args(argv)
     if args.out is None:
         args.out = str(ROOT / "benchmarks" / "out" / f"tune_{args.stage}.csv")
-    return search(args) if args.stage == "search" else evaluate(args)
+    return {"search": search, "stage2": stage2, "eval": evaluate}[args.stage](args)
 
 
 if __name__ == "__main__":

@@ -109,8 +109,10 @@ PRESETS: dict[str, dict] = {
         "outer_iterations": 6,
         "rhs": "previous",
         "alpha": 0.0,
-        "beta": 3.0,
-        "feedback_rounds": 2,
+        "beta": 4.0,
+        "feedback_rounds": 3,
+        "kernel": "position-normal",
+        "normal_sigma": 0.35,
     },
 }
 

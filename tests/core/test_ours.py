@@ -400,7 +400,7 @@ def test_real_bone_paper_barely_denoises_default_does():
     e = {name: compute_metrics(V, denoise(N, F, preset=name, topology=topo)[0], F,
                                topology=topo).Eo_deg for name in ("paper", "default")}
     assert 36.0 < e["paper"] < 39.0  # METHOD.md: about 40 -> 37.5 degrees
-    assert e["default"] < 4.5  # docs/ours-default.md: 3.91 over seeds 0-2
+    assert e["default"] < 4.2  # docs/ours-default.md: 3.87 over seeds 0-2
 
 
 # ------------------------------------------------- reordering, cancellation points

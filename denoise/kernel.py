@@ -153,9 +153,12 @@ class KernelGraph:
         idt = _index_dtype(max(len(rows), n) + 1)
         # scipy's COO -> CSR is a counting sort by row, then a sort within each row:
         # much faster than a global sort of the entries (there are no duplicates)
-        P = sp.coo_matrix((src + 1, (rows.astype(idt), cols.astype(idt))), shape=(n, n)).tocsr()
-        P.sort_indices()
+        P = sp.coo_matrix((src + 1, (rows.astype(idt), cols.astype(idt))), shape=(n, n))
         del rows, cols, src
+        yield
+        P = P.tocsr()
+        yield
+        P.sort_indices()
         yield
         self.indices = P.indices.astype(idt, copy=False)
         self.indptr = P.indptr.astype(idt, copy=False)
@@ -290,18 +293,63 @@ class KernelGraph:
         return sp.csr_matrix((data, self.indices, self.indptr), shape=(self.n, self.n))
 
     def vertex_normals(self, U: np.ndarray) -> np.ndarray:
-        """Unit area-weighted vertex normals of the active coordinates ``U``."""
+        """Unit area-weighted vertex normals ``(n, 3)`` of the row coordinates ``U``."""
+        Ut = np.ascontiguousarray(np.asarray(U, dtype=np.float64).T)
+        return np.ascontiguousarray(self.vertex_normals_t(Ut).T)
+
+    def vertex_normals_t(self, Ut: np.ndarray) -> np.ndarray:
+        """Unit area-weighted vertex normals, coordinate-major ``(3, n)``, from ``Ut``.
+
+        The sum over the faces at each vertex of the face's cross product (twice its
+        area times its normal), normalised; 0 where that sum vanishes.  Faces are kept
+        in row numbering with a vertex-face incidence matrix (built on first use), so
+        every step is a 1-D gather, a 1-D product or a sparse product.
+        """
+        f0, f1, f2, incidence = self._faces
+        a = [row[f1] - row[f0] for row in Ut]
+        b = [row[f2] - row[f0] for row in Ut]
+        N = np.empty((3, self.n))
+        for c in range(3):
+            i, j = (c + 1) % 3, (c + 2) % 3
+            cross = a[i] * b[j]
+            cross -= a[j] * b[i]
+            N[c] = incidence @ cross
+        norm = np.sqrt(np.einsum("ij,ij->j", N, N))
+        np.divide(N, norm, out=N, where=norm > 0)
+        N[:, norm == 0] = 0.0
+        return N
+
+    def prepare_normals(self):
+        """Build the face arrays of :meth:`vertex_normals_t` (cached); a generator that
+        yields ``None`` between the phases of a first build."""
+        if self.__dict__.get("_face_arrays") is not None:
+            return
         F = self.topology.F
-        if self.identity:
-            full = U
-        else:
-            full = np.zeros((self.n_vertices, 3))
-            full[self.active] = U
-        v0 = full[F[:, 0]]
-        C = np.cross(full[F[:, 1]] - v0, full[F[:, 2]] - v0)
-        N = self.restrict(self.topology.vertex_faces @ C)
-        norm = np.linalg.norm(N, axis=1, keepdims=True)
-        return np.divide(N, norm, out=np.zeros_like(N), where=norm > 0)
+        local = np.full(self.n_vertices, -1, dtype=np.int64)
+        local[self.active] = np.arange(self.n)
+        FL = local[F] if len(F) else np.zeros((0, 3), np.int64)
+        # a face with a vertex outside the system lists one vertex three times: its
+        # cross product is 0, so leaving it out changes nothing
+        FL = FL[(FL >= 0).all(axis=1)]
+        yield
+        FL = FL[np.argsort(FL.min(axis=1), kind="stable")] if len(FL) else FL
+        yield
+        m = len(FL)
+        # face -> corner rows have exactly 3 entries each: that CSR needs no sorting,
+        # and its transpose (CSC, vertex x face) is the incidence matrix
+        faces = sp.csr_matrix((np.ones(3 * m), FL.ravel(), np.arange(0, 3 * m + 1, 3)),
+                              shape=(m, self.n))
+        incidence = faces.T
+        yield
+        cols = [np.ascontiguousarray(FL[:, k], dtype=np.intp) for k in range(3)]
+        self._face_arrays = (cols[0], cols[1], cols[2], incidence)
+
+    @property
+    def _faces(self):
+        if self.__dict__.get("_face_arrays") is None:
+            for _ in self.prepare_normals():
+                pass
+        return self._face_arrays
 
 
 def _sorted_median(X: np.ndarray) -> np.ndarray:
@@ -384,8 +432,9 @@ def edge_similarity(
     else:
         s = (lengths == 0).astype(np.float64)
     if kernel == "position-normal":
-        N = graph.vertex_normals(U)
-        dn = N[graph.edges[:, 0]] - N[graph.edges[:, 1]]
-        q = np.einsum("ij,ij->i", dn, dn) / (2.0 * normal_sigma**2)
-        s *= np.exp(-q)
+        Nt = graph.vertex_normals_t(np.ascontiguousarray(np.asarray(U, dtype=np.float64).T))
+        q = graph.edge_lengths_t(Nt)  # |n_i - n_j| per edge
+        q *= q
+        q *= -0.5 / normal_sigma**2
+        s *= np.exp(q, out=q)
     return s

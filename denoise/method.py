@@ -353,6 +353,9 @@ class OursSolver:
             h = bandwidth(g, lengths, p["bandwidth_rule"])
         h *= float(p["bandwidth_scale"])
         yield "bandwidth"
+        if p["kernel"] == "position-normal":
+            for _ in g.prepare_normals():  # first use only
+                yield "normals"
         s = edge_similarity(g, ut.T, h, lengths=lengths, kernel=p["kernel"],
                             normal_sigma=float(p["normal_sigma"]))
         K = g.matrix(g.fill(s, kd))

@@ -471,3 +471,32 @@ def test_cg_steps_known_residual_and_yields():
     np.testing.assert_array_equal(out["computed"][0], out["given"][0])
     np.testing.assert_allclose(out["given"][0].T, np.linalg.solve(A.toarray(), Bt.T), rtol=1e-7)
     assert np.array_equal(R0, Bt - np.stack([A @ x for x in X0]))  # r0t not modified
+
+
+@pytest.mark.parametrize("reorder", [False, True])
+def test_vertex_normals_and_normal_kernel_against_a_direct_formula(reorder):
+    from denoise.kernel import edge_similarity
+
+    V, F, iso, _ = awkward_mesh()  # degenerate and duplicate faces, isolated vertices
+    N = add_noise(V, F, 0.3, model="gaussian", seed=5)
+    topo = Topology(F, len(N))
+    g = KernelGraph.for_topology(topo, reorder=reorder)
+    # reference: per-face cross products summed at the corners (a repeated corner once)
+    C = np.cross(N[F[:, 1]] - N[F[:, 0]], N[F[:, 2]] - N[F[:, 0]])
+    S = np.zeros_like(N)
+    for f, c in zip(F, C, strict=True):
+        for i in set(f.tolist()):
+            S[i] += c
+    norm = np.linalg.norm(S, axis=1, keepdims=True)
+    ref = np.divide(S, norm, out=np.zeros_like(S), where=norm > 0)[g.active]
+    U = N[g.active]
+    got = g.vertex_normals(U)
+    np.testing.assert_allclose(got, ref, atol=1e-12)
+    assert np.abs(np.linalg.norm(got, axis=1) - 1).max() < 1e-12
+    h, sigma = 0.7, 0.35
+    s = edge_similarity(g, U, h, kernel="position-normal", normal_sigma=sigma)
+    e = g.edges
+    want = (np.exp(-np.sum((U[e[:, 0]] - U[e[:, 1]]) ** 2, axis=1) / (2 * h * h))
+            * np.exp(-np.sum((ref[e[:, 0]] - ref[e[:, 1]]) ** 2, axis=1) / (2 * sigma**2)))
+    np.testing.assert_allclose(s, want, rtol=1e-12)
+    assert np.ptp(s) > 0.1  # the normal term really varies here

@@ -226,7 +226,7 @@ class OursSolver:
         g = yield from self._throttle(
             KernelGraph.for_topology_steps(self.topology, reorder=True), clock, 0.0, "setup")
         v = g.restrict_t(V)  # (3, n), rows in the graph's order
-        u = v.copy()
+        u = v  # never modified in place: every step makes a new array
         x_prev = None
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))

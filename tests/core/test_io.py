@@ -1,6 +1,9 @@
 import os
 import stat
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -191,3 +194,55 @@ def test_real_meshes_load():
         warnings.simplefilter("error")
         V, F = read_mesh(shared_mesh("cad/fandisk.obj"))
     assert V.shape[0] == 6475
+
+
+def _child(code: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          cwd=str(Path(__file__).resolve().parents[2]), timeout=60)
+
+
+def test_full_disk_is_a_clear_error_and_keeps_the_old_file(tmp_path):
+    """A write that runs out of space (file-size limit, also as root) leaves the old file."""
+    dest = tmp_path / "out.ply"
+    dest.write_bytes(b"previous contents")
+    code = f"""
+import resource, signal, sys
+sys.path.insert(0, 'tests')
+from conftest import icosphere
+from denoise.io import write_mesh
+from denoise.mesh import MeshError
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
+try:
+    write_mesh({str(dest)!r}, *icosphere(4))
+except MeshError as exc:
+    print("MeshError:", exc)
+"""
+    r = _child(code)
+    assert "MeshError:" in r.stdout and "write failed" in r.stdout, r.stdout + r.stderr
+    assert dest.read_bytes() == b"previous contents"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.ply"]
+
+
+def test_killed_export_leaves_no_partial_file(tmp_path):
+    """SIGKILL in the middle of an export: the destination never appears half-written."""
+    dest = tmp_path / "table.csv"
+    code = f"""
+import os, sys, time
+from denoise.io import atomic_write
+with atomic_write({str(dest)!r}, mode="w") as fh:
+    fh.write("half a table" * 1000)
+    fh.flush()
+    print("writing", flush=True)
+    time.sleep(60)
+"""
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True,
+                            cwd=str(Path(__file__).resolve().parents[2]))
+    try:
+        assert proc.stdout.readline().strip() == "writing"
+        proc.kill()
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not dest.exists()

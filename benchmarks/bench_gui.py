@@ -213,7 +213,7 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
             "settle_ms": settle, "proxy_faces": proxy_faces}
 
 
-def bench_redraw(n: int, mesh: str | None):
+def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
     """Milliseconds: slider -> redrawn ``ours`` view, the method's own time, slider -> table row."""
     from PySide6.QtCore import QEventLoop, QSettings, QTimer
     from PySide6.QtWidgets import QApplication
@@ -222,7 +222,8 @@ def bench_redraw(n: int, mesh: str | None):
 
     _app = QApplication.instance() or QApplication([])  # noqa: F841 - kept alive
     settings = QSettings(str(Path("/tmp") / "carpal-bench-gui.ini"), QSettings.Format.IniFormat)
-    win = MainWindow(ViewerOptions(mesh=Path(mesh) if mesh else None, methods="ours:default",
+    key = f"ours:{preset}"
+    win = MainWindow(ViewerOptions(mesh=Path(mesh) if mesh else None, methods=key,
                                    size=(1400, 900)), settings=settings)
     win.show()
 
@@ -243,7 +244,6 @@ def bench_redraw(n: int, mesh: str | None):
             raise TimeoutError(f"no {signal} within {timeout_ms} ms")
 
     wait_for(win.all_finished)
-    key = "ours:default"
     panel = win.method_panels[key]
     spec = panel.slot.spec
     names = [p.name for p in spec.params if p.kind == "float" and not p.optional]
@@ -280,6 +280,7 @@ def main(argv=None) -> int:
     ap.add_argument("--only", default="launch,redraw,cancel,large",
                     help="comma list of parts: launch, redraw, cancel, large (default: all)")
     ap.add_argument("--frames", type=int, default=20, help="camera moves on the large mesh")
+    ap.add_argument("--preset", default="default", help="preset of ours for the redraw part")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     parts = {p.strip() for p in args.only.split(",")}
@@ -315,7 +316,7 @@ def main(argv=None) -> int:
           f"(min {min(launch):.2f}, max {max(launch):.2f}), median {statistics.median(cpu):.2f} s "
           f"CPU; target <= {LAUNCH_TARGET_S} s")
 
-    total, method, row_ms, nv = bench_redraw(args.changes, args.mesh)
+    total, method, row_ms, nv = bench_redraw(args.changes, args.mesh, args.preset)
     med_total, med_method = statistics.median(total), statistics.median(method)
     print(f"slider -> redrawn ours view ({nv} vertices): median {med_total:.0f} ms over "
           f"{len(total)} (min {min(total):.0f}, max {max(total):.0f}); ours itself median "

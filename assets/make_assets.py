@@ -3,9 +3,13 @@
 ``frog_bone.ply``
     One bone of the frog CT label volume that ships inside the pyvista wheel
     (``pyvista/examples/frog_tissues.vti``, label 13 = skeleton): the fifth-largest
-    26-connected skeleton component, holes filled, blurred with a 1-voxel Gaussian and
-    contoured at 0.5 (marching cubes), largest surface component kept.  Closed,
-    manifold, about 15k vertices (the size class of the paper's carpal bones).
+    face-connected skeleton component, holes filled, blurred with a 1-voxel Gaussian,
+    resampled at half the voxel size (linear) and contoured at 0.5 (marching cubes,
+    about 61k vertices), largest surface component kept, then reduced to 15k vertices by
+    quadric decimation with volume preservation.  Decimation replaces the slivers of
+    marching cubes by near-regular triangles (mean circumradius/shortest edge 3.4 -> 0.98).
+    Closed, manifold, genus 3, about 15k vertices (the size class of the paper's carpal
+    bones).
     Units: voxel units (x, y spacing 1, z spacing 1.5).
 ``sharp_block.ply``
     A procedural model with sharp features: a uniformly triangulated box whose top and
@@ -51,12 +55,14 @@ def frog_bone() -> tuple[np.ndarray, np.ndarray]:
     lo, hi = idx.min(axis=0) - 3, idx.max(axis=0) + 4
     crop = ndi.binary_fill_holes(bone[lo[0]:hi[0], lo[1]:hi[1], lo[2]:hi[2]]).astype(float)
     crop = ndi.gaussian_filter(crop, 1.0)
+    crop = ndi.zoom(crop, 2, order=1)
     sx, sy, sz = grid.spacing
-    img = pv.ImageData(dimensions=crop.shape[::-1], spacing=(sx, sy, sz),
+    img = pv.ImageData(dimensions=crop.shape[::-1], spacing=(sx / 2, sy / 2, sz / 2),
                        origin=(lo[2] * sx, lo[1] * sy, lo[0] * sz))
     img.point_data["m"] = crop.ravel()
     surf = img.contour([0.5], scalars="m").triangulate().clean()
     surf = surf.connectivity("largest").clean()
+    surf = surf.decimate(1.0 - 15000 / surf.n_points, volume_preservation=True).clean()
     V = np.asarray(surf.points, dtype=np.float64)
     F = np.asarray(surf.regular_faces, dtype=np.int64)
     return V, _outward(V, F)

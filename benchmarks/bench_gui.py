@@ -215,7 +215,7 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
 
 def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
     """Milliseconds: slider -> redrawn ``ours`` view, the method's own time, slider -> table row."""
-    from PySide6.QtCore import QEventLoop, QSettings, QTimer
+    from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
 
     from app.main_window import MainWindow, ViewerOptions
@@ -227,23 +227,7 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
                                    size=(1400, 900)), settings=settings)
     win.show()
 
-    def wait_for(signal, timeout_ms=120000, check=None):
-        loop = QEventLoop()
-        got = []
-
-        def on(*args):
-            if check is None or check(*args):
-                got.append(args)
-                loop.quit()
-
-        signal.connect(on)
-        QTimer.singleShot(timeout_ms, loop.quit)
-        loop.exec()
-        signal.disconnect(on)
-        if not got:
-            raise TimeoutError(f"no {signal} within {timeout_ms} ms")
-
-    wait_for(win.all_finished)
+    _wait(win.all_finished)
     panel = win.method_panels[key]
     spec = panel.slot.spec
     names = [p.name for p in spec.params if p.kind == "float" and not p.optional]
@@ -261,7 +245,7 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
             editor.spin.setValue(value)  # the log editor's box; moves the slider too
         else:
             editor.slider.setValue(value)
-        wait_for(win.slot_finished, check=lambda k: k == key)
+        _wait(win.slot_finished, check=lambda k: k == key)
         win.slot_drawn.disconnect(drawn)
         total.append(1000 * (marks["drawn"] - t0))
         row_ms.append(1000 * (time.perf_counter() - t0))

@@ -123,9 +123,9 @@ class PatchStructure:
         The patches grouped by size for the pairwise comparisons.  ``members`` is
         ``(len(faces), K)`` (int32), padded with the patch's own face (a repeat does not
         change a maximum over pairs).  ``pairs`` is the ``(iu, ju)`` of
-        ``numpy.triu_indices(K, 1)``: the pairs of members compared for every patch of
-        the block, on the fly, or ``None`` for large patches, which are compared with a
-        Gram matrix.
+        ``numpy.triu_indices(K, 1)``, the pairs of members compared for every patch of
+        the block (on the fly, member by member against the later members), or ``None``
+        for large patches, which are compared with a Gram matrix.
     pairs : numpy.ndarray, shape (P, 2)
         Faces sharing an edge (the "edges" of the normal field).
     inner_indptr, inner_pairs : numpy.ndarray
@@ -262,16 +262,32 @@ def patch_consistency(N: np.ndarray, ps: PatchStructure, eps: float = 1e-9) -> n
     # memory traffic of the largest gathers
     N32 = N.astype(np.float32)
     sq = rowdot(N32, N32)
+    X, Y, Z = (np.ascontiguousarray(N32[:, k]) for k in range(3))
     D2 = np.zeros(m)
     for faces, members, tri in ps.blocks:
         if tri is not None:
-            if not len(tri[0]):
+            K = members.shape[1]
+            if K < 2:
                 continue
-            a = members[:, tri[0]].ravel()
-            b = members[:, tri[1]].ravel()
-            d2 = sq.take(a) + sq.take(b) - 2.0 * rowdot(N32.take(a, axis=0), N32.take(b, axis=0))
-            d2[a == b] = 0.0  # pad pairs
-            D2[faces] = d2.reshape(len(faces), -1).max(axis=1)
+            # member by member against the later members, vectorised over the faces of
+            # the block (members gathered once, as (K, faces) component arrays); the
+            # same float32 operations, in the same order, as a row-wise dot product
+            mT = np.ascontiguousarray(members.T)
+            Px, Py, Pz, S = X.take(mT), Y.take(mT), Z.take(mT), sq.take(mT)
+            best = np.full(len(faces), -np.inf, dtype=np.float32)
+            # pads (repeats of the patch's own face) sit in the slots past the
+            # smallest patch of the block: only those slots need the pad test
+            kmin = int(np.diff(ps.indptr)[faces].min())
+            for i in range(K - 1):
+                dot = Px[i] * Px[i + 1 :]
+                dot += Py[i] * Py[i + 1 :]
+                dot += Pz[i] * Pz[i + 1 :]
+                d2 = (S[i] + S[i + 1 :]) - 2.0 * dot
+                j = max(i + 1, kmin)
+                if j < K:  # pad pairs compare a face with itself
+                    d2[j - i - 1 :][mT[i] == mT[j:]] = 0.0
+                np.maximum(best, d2.max(axis=0), out=best)
+            D2[faces] = best
         else:
             P = N32.take(members, axis=0)
             s = sq.take(members)

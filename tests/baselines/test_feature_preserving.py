@@ -204,6 +204,37 @@ def test_patch_consistency_matches_brute_force():
         assert H[j] == pytest.approx(expect, rel=1e-5)  # pairwise part in float32
 
 
+def test_patch_consistency_pads_and_flat_patches():
+    # a fan of many faces around one vertex (patches above _LARGE_PATCH, Gram branch)
+    # next to a plane with a boundary (patches of mixed sizes, padded within a block):
+    # flat patches are exactly consistent, the rest match the brute force
+    V, F = grid_plane(6)
+    k = 48
+    ang = np.linspace(0.0, 2 * np.pi, k, endpoint=False)
+    ring = np.c_[3.0 + np.cos(ang), np.sin(ang), 0.3 * np.cos(3 * ang)]
+    n0, m0 = len(V), len(F)
+    V = np.vstack([V, [[3.0, 0.0, 0.5]], ring])
+    fan = np.array([[n0, n0 + 1 + i, n0 + 1 + (i + 1) % k] for i in range(k)])
+    F = np.vstack([F, fan])
+    topo = Topology(F, len(V))
+    N = face_normals(V, F)
+    ps = _guided.patch_structure(topo)
+    H = _guided.patch_consistency(N, ps)
+    patches = _brute_patches(F, len(F))
+    edges = topo.face_adjacency_edge
+    assert max(len(P) for P in patches) > _guided._LARGE_PATCH
+    assert len({len(P) for P in patches}) > 3
+    for j, P in enumerate(patches):
+        D = max(np.linalg.norm(N[a] - N[b]) for a in P for b in P)
+        inside = [e for e in edges if e[0] in P and e[1] in P]
+        tv = [np.linalg.norm(N[a] - N[b]) for a, b in inside]
+        expect = D * max(tv, default=0.0) / (sum(tv) + 1e-9)
+        if j < m0:  # the plane: every patch flat
+            assert H[j] == 0.0
+        else:
+            assert H[j] == pytest.approx(expect, rel=1e-5, abs=1e-9)
+
+
 def test_radius_neighbourhood_matches_breadth_first_search():
     V, F = icosphere(2)
     V = add_noise(V, F, 0.6, seed=9)

@@ -218,6 +218,9 @@ register(
         presets={
             "default": {},
             "topological": {"neighbourhood": "topological"},
+            # CAD parts with sharp edges: tuned on block, fandisk and partLp at 0.5
+            # normal noise, seed 100 (docs/baselines-feature.md); worse on the CT bones
+            "sharp": {"normal_iterations": 60, "sigma_r": 0.3},
         },
         reference=(
             "W. Zhang, B. Deng, J. Zhang, S. Bouaziz, L. Liu. Guided mesh normal "

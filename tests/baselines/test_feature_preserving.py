@@ -35,9 +35,19 @@ def _run(name, V, F, **kw):
 def test_registered_with_valid_defaults(name):
     m = get_method(name)
     assert m.reference
-    values = m.resolve("default")
-    for p in m.params:
-        assert p.validate(values[p.name]) == values[p.name]
+    for preset in m.presets:
+        values = m.resolve(preset)
+        for p in m.params:
+            assert p.validate(values[p.name]) == values[p.name]
+
+
+def test_gnf_sharp_preset_beats_default_on_noisy_cube():
+    # the CAD preset (more rounds, narrower range kernel) keeps a cube's edges better
+    V, F = cube(12)
+    Vn = add_noise(V, F, 0.5, seed=2)
+    default = _eo(V, _run("gnf", Vn, F).U, F)
+    sharp = _eo(V, _run("gnf", Vn, F, preset="sharp").U, F)
+    assert sharp < default - 0.5, (default, sharp)
 
 
 # ------------------------------------------------------------- denoising quality

@@ -383,14 +383,9 @@ def _cmd_run(args) -> int:
 
 
 def _check_writable_target(path: str, inputs, suffixes: Sequence[str] | None = None) -> None:
-    from .io import WRITE_FORMATS
+    from .io import WRITE_FORMATS, check_destination
 
-    dest = Path(path)
-    for p in inputs:
-        if p is not None and Path(p).exists() and dest.exists() and os.path.samefile(p, dest):
-            raise UsageError(f"{dest}: refusing to overwrite the input file")
-    if not dest.parent.is_dir():
-        raise UsageError(f"{dest}: folder {dest.parent} does not exist")
+    dest = check_destination(path, protect=inputs)
     allowed = tuple(suffixes) if suffixes is not None else WRITE_FORMATS + (".csv",)
     if dest.suffix.lower() not in allowed:
         raise UsageError(f"{dest}: unsupported output format {dest.suffix!r}")

@@ -39,6 +39,7 @@ __all__ = [
     "write_mesh",
     "atomic_write",
     "atomic_path",
+    "check_destination",
     "default_mesh_path",
     "sharp_mesh_path",
 ]
@@ -473,6 +474,24 @@ def _same_file(a: Path, b: Path) -> bool:
         return False
 
 
+def check_destination(path, *, protect: Iterable = ()) -> Path:
+    """Raise MeshError unless ``path`` may be written: not a protected input, not a
+    folder, in an existing folder.  Returns ``path`` as a Path.
+
+    :func:`atomic_path` calls it; callers call it too to refuse a bad output before
+    any long work.
+    """
+    dest = Path(path)
+    for p in protect:
+        if p is not None and (Path(p).resolve() == dest.resolve() or _same_file(Path(p), dest)):
+            raise MeshError(f"{dest}: refusing to overwrite the input file")
+    if not dest.parent.is_dir():
+        raise MeshError(f"{dest}: folder {dest.parent} does not exist")
+    if dest.is_dir():
+        raise MeshError(f"{dest}: is a folder")
+    return dest
+
+
 @contextlib.contextmanager
 def atomic_path(path, *, protect: Iterable = ()) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
@@ -491,15 +510,8 @@ def atomic_path(path, *, protect: Iterable = ()) -> Iterator[Path]:
         writable, or the disk is full.  The destination is then left as it was and
         the temporary file is removed.
     """
-    dest = Path(path)
-    for p in protect:
-        if p is not None and (Path(p).resolve() == dest.resolve() or _same_file(Path(p), dest)):
-            raise MeshError(f"{dest}: refusing to overwrite the input file")
+    dest = check_destination(path, protect=protect)
     folder = dest.parent
-    if not folder.is_dir():
-        raise MeshError(f"{dest}: folder {folder} does not exist")
-    if dest.is_dir():
-        raise MeshError(f"{dest}: is a folder")
     try:
         fd, name = tempfile.mkstemp(prefix=f".{dest.stem}.", suffix=f".part{dest.suffix}", dir=folder)
         os.close(fd)

@@ -17,7 +17,7 @@ __all__ = ["build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from denoise.noise import NOISE_MODELS
+    from carpal_denoise.evaluation.noise import NOISE_MODELS
 
     from .state import COLOR_MODES, NOISE_MAX
 
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _options(args, parser):
-    from denoise.mesh import MeshError
+    from carpal_denoise.mesh.validate import MeshError
 
     from .main_window import ViewerOptions
     from .state import NoiseSettings
@@ -84,8 +84,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     os.environ.setdefault("VTK_SILENCE_GET_VOID_POINTER_WARNINGS", "1")
-    from denoise.mesh import MeshError
-    from denoise.runtime import limit_blas_threads
+    from carpal_denoise.mesh.validate import MeshError
+    from carpal_denoise.runtime import limit_blas_threads
 
     limit_blas_threads()  # the same reduction order as `carpal-denoise run`
 

@@ -7,9 +7,9 @@ from pathlib import Path
 
 import numpy as np
 
-from denoise.io import WRITE_FORMATS, atomic_write, write_mesh
-from denoise.mesh import MeshError
-from denoise.pipeline import write_csv
+from carpal_denoise.evaluation.pipeline import write_csv
+from carpal_denoise.mesh.io import WRITE_FORMATS, atomic_write, write_mesh
+from carpal_denoise.mesh.validate import MeshError
 
 __all__ = ["write_png", "write_metrics_csv", "write_meshes", "mesh_filename"]
 
@@ -39,7 +39,7 @@ def write_png(path, image: np.ndarray, *, protect: Iterable = ()) -> Path:
 
 
 def write_metrics_csv(path, rows: Iterable[Mapping], *, protect: Iterable = ()) -> Path:
-    """The metric table as CSV with the CLI's columns (:func:`denoise.pipeline.write_csv`)."""
+    """The metric table as CSV with the CLI's columns (see ``evaluation.pipeline.write_csv``)."""
     return write_csv(path, list(rows), protect=protect)
 
 

@@ -1,12 +1,12 @@
 """The viewer's Figures menu, run in a child process: ``python -m app.figure_proc INPUT.npz``.
 
-:func:`denoise.figures.make_figures` draws with matplotlib and an off-screen VTK window.
+:func:`carpal_denoise.experiments.figures.make_figures` draws with matplotlib and an off-screen VTK window.
 Run inside the viewer it would either block the GUI thread for seconds or touch VTK
 from a worker thread; a child process does neither and can be stopped at any time.
 
 The viewer writes the case and its results with :func:`write_input`; the child prints
 one line per step and, last, ``written <json>`` (figure name to path).  Exit status 2
-and ``error: ...`` on stderr for a bad input (a :class:`~denoise.mesh.MeshError`).
+and ``error: ...`` on stderr for a bad input (a :class:`~carpal_denoise.mesh.validate.MeshError`).
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ def write_input(path, case, results: dict, out_dir, *, laplacian: bool = True) -
     ----------
     path : path
         ``.npz`` file to write.
-    case : denoise.pipeline.Case
+    case : carpal_denoise.evaluation.pipeline.Case
     results : dict
         Label to result vertices ``(n, 3)``.
     out_dir : path
@@ -51,8 +51,8 @@ def write_input(path, case, results: dict, out_dir, *, laplacian: bool = True) -
 
 def read_input(path):
     """The case, results, output folder and ``laplacian`` flag saved by :func:`write_input`."""
-    from denoise.geometry import Topology
-    from denoise.pipeline import Case
+    from carpal_denoise.evaluation.pipeline import Case
+    from carpal_denoise.mesh.topology import Topology
 
     with np.load(path, allow_pickle=False) as z:
         meta = json.loads(str(z["meta"]))
@@ -67,8 +67,8 @@ def read_input(path):
 
 def main(argv: list[str] | None = None) -> int:
     """Draw the figures of a saved case; print progress and the files written."""
-    from denoise import figures
-    from denoise.mesh import MeshError
+    from carpal_denoise.experiments import figures
+    from carpal_denoise.mesh.validate import MeshError
 
     args = sys.argv[1:] if argv is None else list(argv)
     if len(args) != 1:

@@ -34,8 +34,8 @@ from PySide6.QtWidgets import (
     QWidget,
 )
 
-from denoise.io import READ_FORMATS, WRITE_FORMATS, default_mesh_path
-from denoise.mesh import MeshError
+from carpal_denoise.mesh.io import READ_FORMATS, WRITE_FORMATS, default_mesh_path
+from carpal_denoise.mesh.validate import MeshError
 
 from . import export
 from .panels import ColorPanel, MethodPanel, NoisePanel, ReportPanel
@@ -155,7 +155,7 @@ class MainWindow(QMainWindow):
         self._session_check: list[dict] | None = None
         self.figure_process = None  # QProcess of the Figures menu
         self.tuned_results: dict = {}  # slot key -> TuneResult applied
-        from denoise.tune import DEFAULT_BUDGET
+        from carpal_denoise.experiments.tune import DEFAULT_BUDGET
 
         self.tune_budget = DEFAULT_BUDGET
 
@@ -338,7 +338,7 @@ class MainWindow(QMainWindow):
         fm = bar.addMenu("F&igures")
         self._action(fm, "Paper's &figures into a folder…", lambda: self.figures_dialog(True),
                      tip="Fig. 1 and 3 (Laplacian of ours/paper), 6-8 (comparison with inset), "
-                         "9-13 (normal errors) of the results shown (denoise.figures)")
+                         "9-13 (normal errors) of the results shown (carpal_denoise.experiments.figures)")
         self._action(fm, "Comparison and error plots only…", lambda: self.figures_dialog(False))
 
         r = bar.addMenu("&Run")
@@ -754,7 +754,7 @@ class MainWindow(QMainWindow):
     def tune_slot(self, key: str) -> None:
         """Tune a slot's parameters in the background (press again to stop).
 
-        Runs :func:`denoise.tune.tune_steps` from the slot's preset on the tuning case
+        Runs :func:`carpal_denoise.experiments.tune.tune_steps` from the slot's preset on the tuning case
         (the same clean mesh and noise, another seed), then sets the values found on
         the sliders, shows them under the panel and reruns the slot.
         """
@@ -791,8 +791,8 @@ class MainWindow(QMainWindow):
 
     # ================================================================== sessions
     def current_session(self):
-        """A :class:`denoise.session.Session` of what is shown (every parameter value)."""
-        from denoise.session import MethodSpec, Session
+        """A :class:`carpal_denoise.experiments.session.Session` of what is shown (every parameter value)."""
+        from carpal_denoise.experiments.session import MethodSpec, Session
 
         st = self.state
         if st.mesh is None or st.mesh.path is None:
@@ -806,7 +806,7 @@ class MainWindow(QMainWindow):
 
     def save_session_to(self, path) -> Path:
         """Write the current session as JSON (atomically; never onto the input mesh)."""
-        from denoise.session import save_session
+        from carpal_denoise.experiments.session import save_session
 
         return save_session(path, self.current_session(), protect=self._protect())
 
@@ -814,9 +814,9 @@ class MainWindow(QMainWindow):
         """Apply a session: noise, methods and parameters, then open its mesh and run.
 
         Once every method has finished, the numbers are compared with the session's
-        stored rows (:func:`denoise.session.compare_results`); a difference is shown.
+        stored rows (:func:`carpal_denoise.experiments.session.compare_results`); a difference is shown.
         """
-        from denoise.session import load_session
+        from carpal_denoise.experiments.session import load_session
 
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
@@ -855,7 +855,7 @@ class MainWindow(QMainWindow):
     def _check_session(self) -> None:
         if self._session_check is None:
             return
-        from denoise.session import compare_results
+        from carpal_denoise.experiments.session import compare_results
 
         stored, self._session_check = self._session_check, None
         matched, diffs = compare_results(stored, self.state.rows())
@@ -890,7 +890,7 @@ class MainWindow(QMainWindow):
     def make_figures(self, folder, *, laplacian: bool = True) -> None:
         """Write the paper's figures of the results shown into ``folder``.
 
-        :func:`denoise.figures.make_figures` runs in a child process
+        :func:`carpal_denoise.experiments.figures.make_figures` runs in a child process
         (:mod:`app.figure_proc`): it draws with matplotlib and an off-screen VTK window,
         which may neither block the GUI thread for seconds nor run on a worker thread
         (only the GUI thread touches VTK here).  Its progress lines go to the status bar;
@@ -914,7 +914,7 @@ class MainWindow(QMainWindow):
         write_input(tmp, st.case, results, folder.resolve(), laplacian=laplacian)
         proc = QProcess(self)
         proc.setProgram(sys.executable)
-        proc.setArguments(["-m", "app.figure_proc", tmp])
+        proc.setArguments(["-m", "carpal_denoise.app.figure_proc", tmp])
         proc.setWorkingDirectory(str(Path(__file__).resolve().parents[1]))
         proc.setProperty("input", tmp)
         self._figure_out: list[str] = []

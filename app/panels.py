@@ -1,6 +1,6 @@
 """Control panels: noise, one panel per method slot (generated from the registry), colouring.
 
-A method panel has one editor per :class:`denoise.registry.Param`: a labelled slider
+A method panel has one editor per :class:`carpal_denoise.registry.Param`: a labelled slider
 spanning the parameter's range (log-spaced travel for ``scale='log'``), a check box for
 ``bool``, a combo box for ``choice``, and an *auto* box for optional parameters.  No
 parameter name or range is written here.
@@ -29,8 +29,8 @@ from PySide6.QtWidgets import (
 )
 from superqt import QDoubleSlider, QLabeledDoubleSlider, QLabeledSlider
 
-from denoise.noise import NOISE_MODELS
-from denoise.registry import Param
+from carpal_denoise.evaluation.noise import NOISE_MODELS
+from carpal_denoise.registry import Param
 
 from .state import COLOR_MODES, COLORMAPS, NOISE_MAX, TRUTH_MODES, NoiseSettings, Slot
 
@@ -236,7 +236,7 @@ class MethodPanel(QGroupBox):
         A parameter or the preset changed (the slot is already updated).
     toggled_slot(key, enabled)
     tune_requested(key)
-        The *Tune* button was pressed (:func:`denoise.tune.tune_steps` from the preset).
+        The *Tune* button was pressed (:func:`carpal_denoise.experiments.tune.tune_steps` from the preset).
     """
 
     edited = Signal(str)
@@ -266,7 +266,7 @@ class MethodPanel(QGroupBox):
         self.tune_button = QPushButton("Tune", self)
         self.tune_button.setToolTip(
             "search the registry ranges for the lowest Ef on a tuning noise seed distinct "
-            "from the one shown (denoise.tune), then apply the values found")
+            "from the one shown (carpal_denoise.experiments.tune), then apply the values found")
         self.tune_button.clicked.connect(lambda: self.tune_requested.emit(self.slot.key))
         top.addWidget(self.preset, 1)
         top.addWidget(self.reset_button)
@@ -486,7 +486,7 @@ class ColorPanel(QGroupBox):
 
 
 class ReportPanel(QWidget):
-    """Read-only mesh report (:func:`denoise.mesh.mesh_report`)."""
+    """Read-only mesh report (:func:`carpal_denoise.mesh.validate.mesh_report`)."""
 
     def __init__(self, parent: QWidget | None = None):
         super().__init__(parent)

@@ -1,7 +1,7 @@
 """The viewer's model: loaded mesh, noise, method slots, results. No Qt, no VTK.
 
 Everything the window shows is derived from a :class:`ViewerState`; the Qt side only
-edits it and draws it.  Numbers come from :mod:`denoise.pipeline`, the path the CLI
+edits it and draws it.  Numbers come from :mod:`carpal_denoise.evaluation.pipeline`, the path the CLI
 uses, so the viewer's table equals ``carpal-denoise run`` for the same mesh, noise
 model, level and seed.
 """
@@ -16,12 +16,12 @@ from typing import Any
 
 import numpy as np
 
-from denoise.geometry import Topology
-from denoise.mesh import MeshError, MeshReport, as_mesh, mesh_report
-from denoise.metrics import face_angle_error, vertex_distance
-from denoise.noise import NOISE_MODELS, add_noise
-from denoise.pipeline import Case, row_for
-from denoise.registry import Method, Result, all_methods, get_method
+from carpal_denoise.evaluation.metrics import face_angle_error, vertex_distance
+from carpal_denoise.evaluation.noise import NOISE_MODELS, add_noise
+from carpal_denoise.evaluation.pipeline import Case, row_for
+from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.mesh.validate import MeshError, MeshReport, as_mesh, mesh_report
+from carpal_denoise.registry import Method, Result, all_methods, get_method
 
 __all__ = [
     "COLOR_MODES",
@@ -105,7 +105,7 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
     Parameters
     ----------
     path : str or os.PathLike, optional
-        File to read with :func:`denoise.io.read_mesh`; the default bone when neither
+        File to read with :func:`carpal_denoise.mesh.io.read_mesh`; the default bone when neither
         ``path`` nor arrays are given.
     V, F : array_like, optional
         Arrays used instead of a file.
@@ -121,7 +121,7 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
     MeshError
         The file cannot be read or does not hold a usable triangle mesh.
     """
-    from denoise.io import default_mesh_path, read_mesh
+    from carpal_denoise.mesh.io import default_mesh_path, read_mesh
 
     if V is None:
         path = Path(path) if path is not None else default_mesh_path()
@@ -160,7 +160,7 @@ class NoiseSettings:
 def make_case(mesh: MeshData, noise: NoiseSettings) -> Case:
     """The pipeline case of ``mesh`` with ``noise``, reusing the mesh's topology.
 
-    Same noise call as :func:`denoise.pipeline.make_case`, so the same noisy vertices.
+    Same noise call as :func:`carpal_denoise.evaluation.pipeline.make_case`, so the same noisy vertices.
     """
     noisy = add_noise(mesh.V, mesh.F, noise.level, model=noise.model, seed=noise.seed,
                       topology=mesh.topology)
@@ -171,7 +171,7 @@ def make_case(mesh: MeshData, noise: NoiseSettings) -> Case:
 def make_scan_case(mesh: MeshData) -> Case:
     """A real scan: the mesh is the methods' input and there is no ground truth.
 
-    Same case as :func:`denoise.pipeline.make_case` without ``noise`` and ``clean``.
+    Same case as :func:`carpal_denoise.evaluation.pipeline.make_case` without ``noise`` and ``clean``.
     """
     return Case(mesh.model, mesh.F, mesh.V, None, None, None, None, mesh.topology)
 
@@ -286,7 +286,7 @@ class SlotResult:
     key : str
         The slot.
     row : dict or None
-        The CSV row, as :func:`denoise.pipeline.row_for` makes it; ``None`` in the
+        The CSV row, as :func:`carpal_denoise.evaluation.pipeline.row_for` makes it; ``None`` in the
         preview that lets the view be drawn before the full measurement.
     result : Result
         The method's result (``U``, parameters, timing).

@@ -18,9 +18,9 @@ from PySide6.QtCore import QObject, QThread, QThreadPool, Signal
 from PySide6.QtCore import Slot as QtSlot
 from superqt.utils import GeneratorWorker, WorkerBase, create_worker
 
-from denoise.mesh import MeshError
-from denoise.pipeline import Case
-from denoise.registry import Progress, get_method
+from carpal_denoise.evaluation.pipeline import Case
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.registry import Progress, get_method
 
 from .state import (
     MeshData,
@@ -43,7 +43,7 @@ def load_job(path) -> MeshData:
 
 def report_job(mesh: MeshData) -> tuple:
     """``(mesh, report)``: the mesh report of a big mesh, computed after it is shown."""
-    from denoise.mesh import mesh_report
+    from carpal_denoise.mesh.validate import mesh_report
 
     return mesh, mesh_report(mesh.V, mesh.F)
 
@@ -80,13 +80,13 @@ def slot_job(
 
 
 def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
-    """Search a method's parameters on a tuning case (:func:`denoise.tune.tune_steps`).
+    """Search a method's parameters on a tuning case (:func:`carpal_denoise.experiments.tune.tune_steps`).
 
     Yields the search's :class:`Progress` between evaluations and returns its
-    :class:`~denoise.tune.TuneResult`.  Closing this generator closes the search,
+    :class:`~carpal_denoise.experiments.tune.TuneResult`.  Closing this generator closes the search,
     which closes the running method at its next step.
     """
-    from denoise.tune import tune_steps
+    from carpal_denoise.experiments.tune import tune_steps
 
     gen = tune_steps(method, case, preset=preset, budget=budget)
     try:

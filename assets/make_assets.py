@@ -29,9 +29,9 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE.parent))
 
-from denoise.io import write_mesh  # noqa: E402
-from denoise.mesh import mesh_report  # noqa: E402
-from denoise.metrics import signed_volume  # noqa: E402
+from carpal_denoise.evaluation.metrics import signed_volume  # noqa: E402
+from carpal_denoise.mesh.io import write_mesh  # noqa: E402
+from carpal_denoise.mesh.validate import mesh_report  # noqa: E402
 
 
 def _outward(V: np.ndarray, F: np.ndarray) -> np.ndarray:

@@ -1,5 +1,5 @@
-"""Comparison methods.  Each public module registers its methods with
-:func:`denoise.registry.register`; the registry imports every module here on first use.
+"""Comparison methods.  Each module defines :class:`carpal_denoise.Method` objects that
+the entry-point group ``carpal_denoise.methods`` in ``pyproject.toml`` names.
 
 Module level imports are numpy and scipy only; open3d is imported inside the functions
 that call it.

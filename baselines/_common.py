@@ -2,7 +2,7 @@
 
 Everything here is vectorised numpy/scipy, takes plain arrays and returns new arrays;
 inputs are never modified.  The structures that depend only on the connectivity are
-cached per :class:`denoise.geometry.Topology` object (weakly: they go away with it), so a
+cached per :class:`carpal_denoise.mesh.topology.Topology` object (weakly: they go away with it), so a
 slider change in the GUI does not rebuild them.
 
 Stable API (other baselines import it):
@@ -21,7 +21,7 @@ Stable API (other baselines import it):
 - :func:`unit_rows` -- rows scaled to unit length, zero rows kept zero.
 - :func:`cg_columns` -- Jacobi-preconditioned CG on all columns of ``B`` at once.
 - :func:`vertex_normals_fast` -- area-weighted unit vertex normals through the cached
-  incidence matrix (same result as :func:`denoise.geometry.vertex_normals` for faces with
+  incidence matrix (same result as :func:`carpal_denoise.mesh.topology.vertex_normals` for faces with
   distinct corners).
 """
 
@@ -34,7 +34,7 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from denoise.geometry import Topology
+from carpal_denoise.mesh.topology import Topology
 
 __all__ = [
     "FaceNeighbourhood",
@@ -90,7 +90,7 @@ def vertex_normals_fast(V: np.ndarray, F: np.ndarray, topology: Topology) -> np.
     """Unit area-weighted vertex normals ``(n, 3)``; zero for vertices without faces.
 
     A face that lists a vertex twice has zero area and contributes nothing, so the result
-    equals :func:`denoise.geometry.vertex_normals`; this version sums through the
+    equals :func:`carpal_denoise.mesh.topology.vertex_normals`; this version sums through the
     topology's sparse incidence matrix, several times faster than ``np.add.at``.
     """
     return unit_rows(topology.vertex_faces @ face_area_vectors(V, F))
@@ -169,7 +169,7 @@ def face_neighbourhood(
 
     Parameters
     ----------
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     kind : {'vertex', 'edge'}
         ``'vertex'``: faces sharing at least one vertex (the 1-ring of the face, used by
         Zheng et al.'s local scheme); ``'edge'``: faces sharing an edge (at most three on a
@@ -227,7 +227,7 @@ def face_neighbourhood(
 def edge_adjacent_face_pairs(topology: Topology) -> np.ndarray:
     """Pairs of distinct faces sharing an edge, ``(P, 2)`` (cached).
 
-    The same set as :attr:`denoise.geometry.Topology.face_adjacency_edge` (possibly in
+    The same set as :attr:`carpal_denoise.mesh.topology.Topology.face_adjacency_edge` (possibly in
     another order); on meshes whose edges have at most two faces it is read off the
     sorted face-edge table instead of a sparse product, several times faster.
     """
@@ -332,7 +332,7 @@ class NormalMatcher:
         Faces.
     normals : numpy.ndarray, shape (m, 3)
         Target unit normals; zero rows mark faces that must not pull (degenerate).
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     fixed : numpy.ndarray of bool, shape (n,), optional
         Vertices that stay where they are.
 

@@ -2,7 +2,7 @@
 
 Vectorised numpy/scipy; arrays in, new arrays out.  The structures that depend only on
 the connectivity (patches, inner edges, chunking of the pairwise comparisons, edge
-opposite corners) are cached per :class:`denoise.geometry.Topology` object, weakly, so
+opposite corners) are cached per :class:`carpal_denoise.mesh.topology.Topology` object, weakly, so
 they are built once per mesh and reused by every run, noise draw and slider change.
 """
 
@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import unit_rows
-from denoise.geometry import Topology
+from carpal_denoise.baselines._common import unit_rows
+from carpal_denoise.mesh.topology import Topology
 
 __all__ = [
     "FacePairs",
@@ -343,7 +343,7 @@ def radius_neighbourhood(C: np.ndarray, topology: Topology, radius: float) -> Fa
     ----------
     C : numpy.ndarray, shape (m, 3)
         Face centroids.
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     radius : float
 
     Returns
@@ -521,7 +521,7 @@ class VertexUpdate:
     F : numpy.ndarray, shape (m, 3)
     normals : numpy.ndarray, shape (m, 3)
         Target normals; zero rows do not pull.
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     """
 
     _PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))

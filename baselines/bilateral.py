@@ -21,7 +21,7 @@ Departures, each for a stated reason:
   topology.  The reference C++ implementation also grows its neighbourhood along mesh
   edges (breadth first within the radius).  With the default ``sigma_c`` the 2-ring
   holds almost the whole ball on a regular mesh; more rings are slower and, at these
-  scales, barely change the result (see ``docs/baselines.md``).
+  scales, barely change the result (see ``docs/carpal_denoise.baselines.md``).
 - The normal is the area-weighted vertex normal of the current mesh (the paper uses the
   1-ring's area-weighted face normals as well).
 """
@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.registry import Method, Param, Progress
 
 from ._common import vertex_normals_fast, vertex_ring_pairs
 
@@ -46,7 +46,7 @@ def bilateral_mesh_denoising(V, F, *, topology, sigma_c, sigma_s, iterations, ri
         Noisy vertices (not modified).
     F : numpy.ndarray, shape (m, 3)
         Faces.
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
         Connectivity of ``F``.
     sigma_c : float
         Spatial (closeness) standard deviation, in mean edge lengths of ``V``; the
@@ -147,25 +147,23 @@ def bilateral_mesh_denoising(V, F, *, topology, sigma_c, sigma_s, iterations, ri
     return U, {"iterations": int(iterations), "mean_neighbours": neighbours}
 
 
-register(
-    Method(
-        name="bilateral",
-        label="Bilateral (Fleishman 2003)",
-        summary="Bilateral mesh denoising: vertices move along the normal by a bilateral "
-        "mean of their neighbours' heights.",
-        iterate=bilateral_mesh_denoising,
-        params=(
-            Param(
-                "sigma_c", 1.2, 0.25, 3.0, scale="log",
-                help="spatial std in mean edge lengths; neighbourhood radius 2*sigma_c",
-            ),
-            Param(
-                "sigma_s", None, 0.01, 5.0, scale="log", optional=True,
-                help="height std in mean edge lengths; auto = std of heights per neighbourhood",
-            ),
-            Param("iterations", 6, 1, 100, kind="int", scale="log", help="number of passes"),
-            Param("rings", 2, 1, 4, kind="int", help="search the ball within this many mesh rings"),
+BILATERAL = Method(
+    name="bilateral",
+    label="Bilateral (Fleishman 2003)",
+    summary="Bilateral mesh denoising: vertices move along the normal by a bilateral "
+    "mean of their neighbours' heights.",
+    iterate=bilateral_mesh_denoising,
+    params=(
+        Param(
+            "sigma_c", 1.2, 0.25, 3.0, scale="log",
+            help="spatial std in mean edge lengths; neighbourhood radius 2*sigma_c",
         ),
-        reference="Fleishman, Drori, Cohen-Or. Bilateral mesh denoising. SIGGRAPH 2003.",
-    )
+        Param(
+            "sigma_s", None, 0.01, 5.0, scale="log", optional=True,
+            help="height std in mean edge lengths; auto = std of heights per neighbourhood",
+        ),
+        Param("iterations", 6, 1, 100, kind="int", scale="log", help="number of passes"),
+        Param("rings", 2, 1, 4, kind="int", help="search the ball within this many mesh rings"),
+    ),
+    reference="Fleishman, Drori, Cohen-Or. Bilateral mesh denoising. SIGGRAPH 2003.",
 )

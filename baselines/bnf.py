@@ -15,7 +15,7 @@ Two stages, both local and iterative:
    mean distance between centroids of edge-adjacent faces.
 2. *Vertex update.*  ``vertex_iterations`` gradient steps that move the vertices so that
    the faces take the filtered normals (Zheng et al. Eq. 10; Sun et al. 2007), see
-   :class:`baselines._common.NormalMatcher`.
+   :class:`carpal_denoise.baselines._common.NormalMatcher`.
 
 Defaults: ``sigma_c`` = 1 (the mean adjacent-centroid distance), ``sigma_s`` = 0.35,
 20 normal and 10 vertex iterations, vertex-sharing neighbourhoods -- the values of the
@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from denoise.geometry import face_areas, face_normals
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.mesh.topology import face_areas, face_normals
+from carpal_denoise.registry import Method, Param, Progress
 
 from ._common import (
     NormalMatcher,
@@ -52,7 +52,7 @@ def filter_face_normals(
     ----------
     V : numpy.ndarray, shape (n, 3)
     F : numpy.ndarray, shape (m, 3)
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     sigma_c : float
         Spatial standard deviation as a multiple of the mean distance between the
         centroids of edge-adjacent faces.
@@ -159,7 +159,7 @@ def bilateral_normal_filtering(
         Noisy vertices (not modified).
     F : numpy.ndarray, shape (m, 3)
         Faces.
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     sigma_c : float
         Spatial std, multiple of the mean adjacent-centroid distance.
     sigma_s : float
@@ -208,35 +208,33 @@ def bilateral_normal_filtering(
     }
 
 
-register(
-    Method(
-        name="bnf",
-        label="Bilateral normal filtering (Zheng 2011)",
-        summary="Bilateral filtering of face normals (spatial and normal-range Gaussians), "
-        "then vertices updated to match them; keeps sharp edges.",
-        iterate=bilateral_normal_filtering,
-        params=(
-            Param(
-                "sigma_c", 1.0, 0.1, 5.0, scale="log",
-                help="spatial std, multiple of the mean adjacent face-centroid distance",
-            ),
-            Param("sigma_s", 0.35, 0.05, 2.0, scale="log", help="std on |n_i - n_j|"),
-            Param("normal_iterations", 20, 1, 200, kind="int", scale="log",
-                  help="face-normal filtering passes"),
-            Param("vertex_iterations", 10, 1, 200, kind="int", scale="log",
-                  help="vertex update steps towards the filtered normals"),
-            Param("neighbours", "vertex", kind="choice", choices=("vertex", "edge"),
-                  help="face neighbourhood: faces sharing a vertex or an edge"),
-            Param("fixed_boundary", True, kind="bool",
-                  help="keep vertices of boundary edges in place during the vertex update"),
+BNF = Method(
+    name="bnf",
+    label="Bilateral normal filtering (Zheng 2011)",
+    summary="Bilateral filtering of face normals (spatial and normal-range Gaussians), "
+    "then vertices updated to match them; keeps sharp edges.",
+    iterate=bilateral_normal_filtering,
+    params=(
+        Param(
+            "sigma_c", 1.0, 0.1, 5.0, scale="log",
+            help="spatial std, multiple of the mean adjacent face-centroid distance",
         ),
-        presets={
-            "default": {},
-            # measured on CT bones: sigma_s = 0.35 leaves 0.7-level noise in place (25 deg);
-            # 0.45 handles both levels (4-6 deg) but rounds CAD edges more (docs/baselines.md)
-            "high-noise": {"sigma_s": 0.45},
-        },
-        reference="Zheng, Fu, Au, Tai. Bilateral normal filtering for mesh denoising. "
-        "IEEE TVCG 17(10), 2011.",
-    )
+        Param("sigma_s", 0.35, 0.05, 2.0, scale="log", help="std on |n_i - n_j|"),
+        Param("normal_iterations", 20, 1, 200, kind="int", scale="log",
+              help="face-normal filtering passes"),
+        Param("vertex_iterations", 10, 1, 200, kind="int", scale="log",
+              help="vertex update steps towards the filtered normals"),
+        Param("neighbours", "vertex", kind="choice", choices=("vertex", "edge"),
+              help="face neighbourhood: faces sharing a vertex or an edge"),
+        Param("fixed_boundary", True, kind="bool",
+              help="keep vertices of boundary edges in place during the vertex update"),
+    ),
+    presets={
+        "default": {},
+        # measured on CT bones: sigma_s = 0.35 leaves 0.7-level noise in place (25 deg);
+        # 0.45 handles both levels (4-6 deg) but rounds CAD edges more (docs/carpal_denoise.baselines.md)
+        "high-noise": {"sigma_s": 0.45},
+    },
+    reference="Zheng, Fu, Au, Tai. Bilateral normal filtering for mesh denoising. "
+    "IEEE TVCG 17(10), 2011.",
 )

@@ -27,7 +27,7 @@ scheme): geometric neighbourhood of radius 2 (times the mean adjacent-centroid d
 of the input), ``sigma_s = 1``, ``sigma_r = 0.35``, 20 normal and 10 vertex iterations.
 
 Everything that depends on the connectivity only (patches, their inner edges, the
-blocks of pairwise comparisons) is built once per :class:`~denoise.geometry.Topology`
+blocks of pairwise comparisons) is built once per :class:`~carpal_denoise.mesh.topology.Topology`
 and cached; the radius neighbourhood depends on the input coordinates and is built once
 per run, as in the reference.
 """
@@ -37,8 +37,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import unit_rows
-from baselines._guided import (
+from carpal_denoise.baselines._common import unit_rows
+from carpal_denoise.baselines._guided import (
     FacePairs,
     VertexUpdate,
     centroids,
@@ -54,7 +54,7 @@ from baselines._guided import (
     rowdot,
     vertex_ring,
 )
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.registry import Method, Param, Progress
 
 __all__ = ["guidance_normals", "iterate", "joint_bilateral"]
 
@@ -68,7 +68,7 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology) -> np.ndarray:
         Current unit face normals (zero rows for degenerate faces).
     areas : numpy.ndarray, shape (m,)
         Face areas (the weights of the patch means).
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
 
     Returns
     -------
@@ -106,7 +106,7 @@ def joint_bilateral(N, areas, C, G, nb, s_abs: float, sigma_r: float) -> np.ndar
         Face centroids.
     G : numpy.ndarray, shape (m, 3)
         Guidance normals.
-    nb : baselines._guided.FacePairs
+    nb : carpal_denoise.baselines._guided.FacePairs
         The filter neighbourhood of every face.
     s_abs, sigma_r : float
 
@@ -157,7 +157,7 @@ def iterate(
     ----------
     V : numpy.ndarray, shape (n, 3)
     F : numpy.ndarray, shape (m, 3)
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     neighbourhood : {'geometric', 'topological'}
         Filter over the faces within ``radius`` (grown through shared vertices), or over
         the faces sharing a vertex.
@@ -216,52 +216,50 @@ def iterate(
     return U, info
 
 
-register(
-    Method(
-        name="gnf",
-        label="Guided normal filtering (Zhang et al. 2015)",
-        summary=(
-            "Joint bilateral filtering of face normals guided by the most consistent "
-            "neighbouring patch, then vertex update; local iterative scheme."
+GNF = Method(
+    name="gnf",
+    label="Guided normal filtering (Zhang et al. 2015)",
+    summary=(
+        "Joint bilateral filtering of face normals guided by the most consistent "
+        "neighbouring patch, then vertex update; local iterative scheme."
+    ),
+    iterate=iterate,
+    params=(
+        Param(
+            "neighbourhood", "geometric", kind="choice",
+            choices=("geometric", "topological"),
+            help="filter over faces within the radius, or over faces sharing a vertex",
         ),
-        iterate=iterate,
-        params=(
-            Param(
-                "neighbourhood", "geometric", kind="choice",
-                choices=("geometric", "topological"),
-                help="filter over faces within the radius, or over faces sharing a vertex",
-            ),
-            Param(
-                "radius", 2.0, 0.1, 10.0,
-                help="geometric neighbourhood radius, x mean adjacent-centroid distance",
-            ),
-            Param(
-                "sigma_s", 1.0, 0.05, 10.0, scale="log",
-                help="spatial kernel width, x mean adjacent-centroid distance",
-            ),
-            Param(
-                "sigma_r", 0.35, 0.01, 10.0, scale="log",
-                help="range kernel width on guidance-normal differences",
-            ),
-            Param(
-                "normal_iterations", 20, 1, 500, kind="int",
-                help="rounds of guidance + joint bilateral filtering (+ vertex update)",
-            ),
-            Param(
-                "vertex_iterations", 10, 1, 500, kind="int",
-                help="vertex-update steps after each filtering round",
-            ),
+        Param(
+            "radius", 2.0, 0.1, 10.0,
+            help="geometric neighbourhood radius, x mean adjacent-centroid distance",
         ),
-        presets={
-            "default": {},
-            "topological": {"neighbourhood": "topological"},
-            # CAD parts with sharp edges: tuned on block, fandisk and partLp at 0.5
-            # normal noise, seed 100 (docs/baselines-feature.md); worse on the CT bones
-            "sharp": {"normal_iterations": 60, "sigma_r": 0.3},
-        },
-        reference=(
-            "W. Zhang, B. Deng, J. Zhang, S. Bouaziz, L. Liu. Guided mesh normal "
-            "filtering. Computer Graphics Forum 34(7):23-34, 2015."
+        Param(
+            "sigma_s", 1.0, 0.05, 10.0, scale="log",
+            help="spatial kernel width, x mean adjacent-centroid distance",
         ),
-    )
+        Param(
+            "sigma_r", 0.35, 0.01, 10.0, scale="log",
+            help="range kernel width on guidance-normal differences",
+        ),
+        Param(
+            "normal_iterations", 20, 1, 500, kind="int",
+            help="rounds of guidance + joint bilateral filtering (+ vertex update)",
+        ),
+        Param(
+            "vertex_iterations", 10, 1, 500, kind="int",
+            help="vertex-update steps after each filtering round",
+        ),
+    ),
+    presets={
+        "default": {},
+        "topological": {"neighbourhood": "topological"},
+        # CAD parts with sharp edges: tuned on block, fandisk and partLp at 0.5
+        # normal noise, seed 100 (docs/baselines-feature.md); worse on the CT bones
+        "sharp": {"normal_iterations": 60, "sigma_r": 0.3},
+    },
+    reference=(
+        "W. Zhang, B. Deng, J. Zhang, S. Bouaziz, L. Liu. Guided mesh normal "
+        "filtering. Computer Graphics Forum 34(7):23-34, 2015."
+    ),
 )

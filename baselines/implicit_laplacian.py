@@ -26,9 +26,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import cg_columns
-from denoise.mesh import MeshError
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.baselines._common import cg_columns
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.registry import Method, Param, Progress
 
 __all__ = ["block_pcg", "fairing_matrix", "implicit_laplacian"]
 
@@ -55,7 +55,7 @@ def implicit_laplacian(V, F, *, topology, lam, iterations, rtol=1e-10):
         Noisy vertices (not modified).
     F : numpy.ndarray, shape (m, 3)
         Faces (only their edges matter).
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     lam : float
         Time step ``lambda`` of each implicit step (dimensionless: ``L`` is normalised).
     iterations : int
@@ -99,7 +99,7 @@ def implicit_laplacian(V, F, *, topology, lam, iterations, rtol=1e-10):
 
 
 def block_pcg(M, B, X0, *, rtol=1e-10, maxiter=1000):
-    """:func:`baselines._common.cg_columns` that raises if it stalls and reports the
+    """:func:`carpal_denoise.baselines._common.cg_columns` that raises if it stalls and reports the
     true residual.
 
     Parameters
@@ -136,18 +136,16 @@ def block_pcg(M, B, X0, *, rtol=1e-10, maxiter=1000):
     return X, k, float(rel.max()) if len(rel) else 0.0
 
 
-register(
-    Method(
-        name="implicit-laplacian",
-        label="Implicit Laplacian fairing",
-        summary="Backward Euler steps (I + lam L) u = v of the umbrella Laplacian, "
-        "solved by sparse preconditioned CG.",
-        iterate=implicit_laplacian,
-        params=(
-            Param("lam", 3.0, 0.01, 1000.0, scale="log", help="time step of each implicit step"),
-            Param("iterations", 3, 1, 50, kind="int", scale="log", help="number of implicit steps"),
-        ),
-        reference="Desbrun, Meyer, Schroeder, Barr. Implicit fairing of irregular meshes "
-        "using diffusion and curvature flow. SIGGRAPH 1999.",
-    )
+IMPLICIT_LAPLACIAN = Method(
+    name="implicit-laplacian",
+    label="Implicit Laplacian fairing",
+    summary="Backward Euler steps (I + lam L) u = v of the umbrella Laplacian, "
+    "solved by sparse preconditioned CG.",
+    iterate=implicit_laplacian,
+    params=(
+        Param("lam", 3.0, 0.01, 1000.0, scale="log", help="time step of each implicit step"),
+        Param("iterations", 3, 1, 50, kind="int", scale="log", help="number of implicit steps"),
+    ),
+    reference="Desbrun, Meyer, Schroeder, Barr. Implicit fairing of irregular meshes "
+    "using diffusion and curvature flow. SIGGRAPH 1999.",
 )

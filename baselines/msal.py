@@ -33,14 +33,14 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import cg_columns, unit_rows
-from baselines._guided import (
+from carpal_denoise.baselines._common import cg_columns, unit_rows
+from carpal_denoise.baselines._guided import (
     cotangent_weights,
     face_normals_areas,
     gather,
     mean_edge_length,
 )
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.registry import Method, Param, Progress
 
 __all__ = ["edge_stopping", "iterate"]
 
@@ -77,7 +77,7 @@ def edge_stopping(Xc: np.ndarray, F: np.ndarray, topology, K: float) -> np.ndarr
     Xc : numpy.ndarray, shape (n, 3)
         Coarse-scale vertex positions.
     F : numpy.ndarray, shape (m, 3)
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     K : float
         Threshold on ``t`` (the sine of the angle between an edge and the coarse
         tangent planes at its ends).
@@ -126,7 +126,7 @@ def iterate(V, F, *, topology, iterations, time_step, roughness_scale, edge_stop
     ----------
     V : numpy.ndarray, shape (n, 3)
     F : numpy.ndarray, shape (m, 3)
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     iterations : int
         Implicit steps.
     time_step : float
@@ -182,35 +182,33 @@ def iterate(V, F, *, topology, iterations, time_step, roughness_scale, edge_stop
     return X, {"iterations": total, "cg_iterations": int(worst)}
 
 
-register(
-    Method(
-        name="msal",
-        label="Multiscale anisotropic Laplacian (Huang & Ascher 2008)",
-        summary=(
-            "Implicit anisotropic Laplacian flow of the vertices; diffusion is stopped "
-            "across features detected on the surface smoothed to the roughness scale."
+MSAL = Method(
+    name="msal",
+    label="Multiscale anisotropic Laplacian (Huang & Ascher 2008)",
+    summary=(
+        "Implicit anisotropic Laplacian flow of the vertices; diffusion is stopped "
+        "across features detected on the surface smoothed to the roughness scale."
+    ),
+    iterate=iterate,
+    params=(
+        Param("iterations", 5, 1, 100, kind="int", help="implicit anisotropic steps"),
+        Param("time_step", 0.3, 0.01, 10.0, scale="log", help="tau of each implicit step"),
+        Param(
+            "roughness_scale", 3.0, 0.0, 10.0,
+            help="rings over which the coarse surface for feature detection is smoothed",
         ),
-        iterate=iterate,
-        params=(
-            Param("iterations", 5, 1, 100, kind="int", help="implicit anisotropic steps"),
-            Param("time_step", 0.3, 0.01, 10.0, scale="log", help="tau of each implicit step"),
-            Param(
-                "roughness_scale", 3.0, 0.0, 10.0,
-                help="rings over which the coarse surface for feature detection is smoothed",
-            ),
-            Param(
-                "edge_stop", 0.1, 0.01, 1.0, scale="log",
-                help="edge-stopping threshold on the sine between edge and coarse tangent plane",
-            ),
-            Param(
-                "weights", "uniform", kind="choice", choices=("uniform", "cotangent"),
-                help="edge weights of the Laplacian, times the edge-stopping",
-            ),
+        Param(
+            "edge_stop", 0.1, 0.01, 1.0, scale="log",
+            help="edge-stopping threshold on the sine between edge and coarse tangent plane",
         ),
-        presets={"default": {}, "cotangent": {"weights": "cotangent"}},
-        reference=(
-            "H. Huang, U. Ascher. Fast denoising of surface meshes with intrinsic "
-            "texture. Inverse Problems 24(3):034003, 2008."
+        Param(
+            "weights", "uniform", kind="choice", choices=("uniform", "cotangent"),
+            help="edge weights of the Laplacian, times the edge-stopping",
         ),
-    )
+    ),
+    presets={"default": {}, "cotangent": {"weights": "cotangent"}},
+    reference=(
+        "H. Huang, U. Ascher. Fast denoising of surface meshes with intrinsic "
+        "texture. Inverse Problems 24(3):034003, 2008."
+    ),
 )

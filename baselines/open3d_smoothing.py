@@ -7,7 +7,7 @@ triangle adjacency; one Taubin iteration is a ``lambda_filter`` pass followed by
 pass.  ``open3d`` is imported inside the functions only, so importing this module (and
 the registry) does not load it.
 
-Defaults (measured on the ControlSample1 CT bones at 0.5 noise, ``docs/baselines.md``):
+Defaults (measured on the ControlSample1 CT bones at 0.5 noise, ``docs/carpal_denoise.baselines.md``):
 ``laplacian`` keeps Open3D's ``lambda_filter=0.5`` with 12 iterations (the error minimum;
 more iterations over-smooth).  ``taubin`` uses ``lambda_filter=0.9, mu=-0.93`` with 25
 iterations: with Open3D's inverse-distance weights, long runs (e.g. 100 iterations at
@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.registry import Method, Param, Progress
 
 __all__ = ["laplacian", "taubin"]
 
@@ -73,7 +73,7 @@ def laplacian(V, F, *, topology, number_of_iterations, lambda_filter):
         Noisy vertices (not modified).
     F : numpy.ndarray, shape (m, 3)
         Faces.
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
         Unused (Open3D builds its own adjacency); accepted for the registry interface.
     number_of_iterations : int
         Open3D's ``number_of_iterations``.
@@ -93,7 +93,7 @@ def laplacian(V, F, *, topology, number_of_iterations, lambda_filter):
 
     Examples
     --------
-    >>> from denoise.registry import get_method
+    >>> from carpal_denoise.registry import get_method
     >>> result = get_method("laplacian").run(V, F, number_of_iterations=5)  # doctest: +SKIP
     """
     import open3d as o3d
@@ -117,7 +117,7 @@ def taubin(V, F, *, topology, number_of_iterations, lambda_filter, mu):
         Noisy vertices (not modified).
     F : numpy.ndarray, shape (m, 3)
         Faces.
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
         Unused; accepted for the registry interface.
     number_of_iterations : int
         Open3D's ``number_of_iterations`` (each is a lambda pass and a mu pass).
@@ -149,31 +149,27 @@ def taubin(V, F, *, topology, number_of_iterations, lambda_filter, mu):
 
 _ITER_HELP = "Open3D number_of_iterations (each a pass over all vertices)"
 
-register(
-    Method(
-        name="laplacian",
-        label="Laplacian (Open3D)",
-        summary="Open3D filter_smooth_laplacian: inverse-distance-weighted Laplacian smoothing.",
-        iterate=laplacian,
-        params=(
-            Param("number_of_iterations", 12, 1, 500, kind="int", scale="log", help=_ITER_HELP),
-            Param("lambda_filter", 0.5, 0.01, 1.0, help="step towards the neighbour mean per pass"),
-        ),
-        reference="open3d.geometry.TriangleMesh.filter_smooth_laplacian; Vollmer et al. 1999",
-    )
+LAPLACIAN = Method(
+    name="laplacian",
+    label="Laplacian (Open3D)",
+    summary="Open3D filter_smooth_laplacian: inverse-distance-weighted Laplacian smoothing.",
+    iterate=laplacian,
+    params=(
+        Param("number_of_iterations", 12, 1, 500, kind="int", scale="log", help=_ITER_HELP),
+        Param("lambda_filter", 0.5, 0.01, 1.0, help="step towards the neighbour mean per pass"),
+    ),
+    reference="open3d.geometry.TriangleMesh.filter_smooth_laplacian; Vollmer et al. 1999",
 )
 
-register(
-    Method(
-        name="taubin",
-        label="Taubin (Open3D)",
-        summary="Open3D filter_smooth_taubin: alternating shrink (lambda) and inflate (mu) passes.",
-        iterate=taubin,
-        params=(
-            Param("number_of_iterations", 25, 1, 1000, kind="int", scale="log", help=_ITER_HELP),
-            Param("lambda_filter", 0.9, 0.01, 1.0, help="shrinking step of each iteration"),
-            Param("mu", -0.93, -1.0, -0.01, help="inflating step (negative, |mu| > lambda)"),
-        ),
-        reference="open3d.geometry.TriangleMesh.filter_smooth_taubin; Taubin 1995",
-    )
+TAUBIN = Method(
+    name="taubin",
+    label="Taubin (Open3D)",
+    summary="Open3D filter_smooth_taubin: alternating shrink (lambda) and inflate (mu) passes.",
+    iterate=taubin,
+    params=(
+        Param("number_of_iterations", 25, 1, 1000, kind="int", scale="log", help=_ITER_HELP),
+        Param("lambda_filter", 0.9, 0.01, 1.0, help="shrinking step of each iteration"),
+        Param("mu", -0.93, -1.0, -0.01, help="inflating step (negative, |mu| > lambda)"),
+    ),
+    reference="open3d.geometry.TriangleMesh.filter_smooth_taubin; Taubin 1995",
 )

@@ -45,8 +45,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from baselines._common import unit_rows
-from baselines._guided import (
+from carpal_denoise.baselines._common import unit_rows
+from carpal_denoise.baselines._guided import (
     VertexUpdate,
     chunk_rows,
     edge_face_pairs,
@@ -59,7 +59,7 @@ from baselines._guided import (
     tukey,
     vertex_ring,
 )
-from denoise.registry import Method, Param, Progress, register
+from carpal_denoise.registry import Method, Param, Progress
 
 __all__ = ["filter_normals", "iterate"]
 
@@ -71,7 +71,7 @@ def filter_normals(U, F, *, topology, sigma_s, passes):
     ----------
     U : numpy.ndarray, shape (n, 3)
     F : numpy.ndarray, shape (m, 3)
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     sigma_s : float
         Tukey cut-off on ``||n_i - n_j||`` (which lies in ``[0, 2]``).
     passes : int
@@ -144,7 +144,7 @@ def iterate(
     ----------
     V : numpy.ndarray, shape (n, 3)
     F : numpy.ndarray, shape (m, 3)
-    topology : denoise.geometry.Topology
+    topology : carpal_denoise.mesh.topology.Topology
     sigma_s : float
         Tukey cut-off on face-normal differences (stage 1 and the edge weights).
     lambda_i : float
@@ -184,39 +184,37 @@ def iterate(
     return U, {"iterations": total}
 
 
-register(
-    Method(
-        name="rmd",
-        label="Robust high-fidelity denoising (Yadav et al. 2018)",
-        summary=(
-            "Bilateral face-normal filtering with Tukey's bi-weight, then vertex update "
-            "by edge/face-normal orthogonality plus an edge-weighted differential coordinate."
+RMD = Method(
+    name="rmd",
+    label="Robust high-fidelity denoising (Yadav et al. 2018)",
+    summary=(
+        "Bilateral face-normal filtering with Tukey's bi-weight, then vertex update "
+        "by edge/face-normal orthogonality plus an edge-weighted differential coordinate."
+    ),
+    iterate=iterate,
+    params=(
+        Param(
+            "sigma_s", 1.0, 0.05, 2.0,
+            help="Tukey cut-off on face-normal differences ||n_i - n_j|| (0..2)",
         ),
-        iterate=iterate,
-        params=(
-            Param(
-                "sigma_s", 1.0, 0.05, 2.0,
-                help="Tukey cut-off on face-normal differences ||n_i - n_j|| (0..2)",
-            ),
-            Param(
-                "lambda_i", 0.1, 0.0, 1.0,
-                help="isotropic factor: weight of the edge-weighted differential coordinate",
-            ),
-            Param("iterations", 10, 1, 200, kind="int", help="rounds of normal filtering + vertex update"),
-            Param("normal_iterations", 5, 1, 100, kind="int", help="normal-filter passes per round"),
-            Param("vertex_iterations", 5, 1, 100, kind="int", help="vertex-update steps per round"),
-            Param(
-                "tangential", True, kind="bool",
-                help="project the differential coordinate on the tangent plane (no shrinkage)",
-            ),
+        Param(
+            "lambda_i", 0.1, 0.0, 1.0,
+            help="isotropic factor: weight of the edge-weighted differential coordinate",
         ),
-        presets={
-            "default": {},
-            "full-laplacian": {"tangential": False},
-        },
-        reference=(
-            "S. K. Yadav, U. Reitebuch, K. Polthier. Robust and high fidelity mesh "
-            "denoising. IEEE TVCG 25(6):2304-2310, 2019. doi:10.1109/TVCG.2018.2828818"
+        Param("iterations", 10, 1, 200, kind="int", help="rounds of normal filtering + vertex update"),
+        Param("normal_iterations", 5, 1, 100, kind="int", help="normal-filter passes per round"),
+        Param("vertex_iterations", 5, 1, 100, kind="int", help="vertex-update steps per round"),
+        Param(
+            "tangential", True, kind="bool",
+            help="project the differential coordinate on the tangent plane (no shrinkage)",
         ),
-    )
+    ),
+    presets={
+        "default": {},
+        "full-laplacian": {"tangential": False},
+    },
+    reference=(
+        "S. K. Yadav, U. Reitebuch, K. Polthier. Robust and high fidelity mesh "
+        "denoising. IEEE TVCG 25(6):2304-2310, 2019. doi:10.1109/TVCG.2018.2828818"
+    ),
 )

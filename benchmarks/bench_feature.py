@@ -45,19 +45,19 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from baselines._guided import (  # noqa: E402
+from carpal_denoise.baselines._guided import (  # noqa: E402
     VertexUpdate,
     face_geometry,
     mean_edge_centroid_distance,
     patch_structure,
     radius_neighbourhood,
 )
-from baselines.gnf import guidance_normals, joint_bilateral  # noqa: E402
-from denoise.geometry import Topology, face_normals  # noqa: E402
-from denoise.io import read_mesh  # noqa: E402
-from denoise.metrics import compute_metrics, face_angle_error  # noqa: E402
-from denoise.noise import add_noise  # noqa: E402
-from denoise.registry import get_method, method_names  # noqa: E402
+from carpal_denoise.baselines.gnf import guidance_normals, joint_bilateral  # noqa: E402
+from carpal_denoise.evaluation.metrics import compute_metrics, face_angle_error  # noqa: E402
+from carpal_denoise.evaluation.noise import add_noise  # noqa: E402
+from carpal_denoise.mesh.io import read_mesh  # noqa: E402
+from carpal_denoise.mesh.topology import Topology, face_normals  # noqa: E402
+from carpal_denoise.registry import get_method, method_names  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 CAD = [str(DATA / "cad" / "*.obj"), str(DATA / "cad" / "*.off")]

@@ -102,7 +102,7 @@ def _sleep_events(seconds: float) -> None:
 
 def max_yield_gap(name: str, case) -> tuple[float, float]:
     """Seconds of the longest gap between two yields of ``name``'s generator, and the run."""
-    from denoise.registry import get_method
+    from carpal_denoise.registry import get_method
 
     gen = get_method(name).steps(case.noisy, case.F, topology=case.topology)
     t0 = last = time.perf_counter()
@@ -122,9 +122,9 @@ def bench_cancel(fractions=(0.25, 0.5, 0.75)) -> list[dict]:
     """Cancel -> worker finished, per registered method on the default bone."""
     from PySide6.QtCore import QSettings
 
-    from app.main_window import MainWindow, ViewerOptions
-    from app.state import make_case
-    from denoise.registry import all_methods
+    from carpal_denoise.app.main_window import MainWindow, ViewerOptions
+    from carpal_denoise.app.state import make_case
+    from carpal_denoise.registry import all_methods
 
     _app()
     names = [m.name for m in all_methods() if m.name != "none"]
@@ -168,7 +168,7 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
     """Load time and frame times of the 618k-vertex mesh, clean and noisy views only."""
     from PySide6.QtCore import QSettings
 
-    from app.main_window import MainWindow, ViewerOptions
+    from carpal_denoise.app.main_window import MainWindow, ViewerOptions
 
     if not path.is_file():
         print(f"large mesh: {path} absent, skipped")
@@ -218,7 +218,7 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
     from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
 
-    from app.main_window import MainWindow, ViewerOptions
+    from carpal_denoise.app.main_window import MainWindow, ViewerOptions
 
     _app = QApplication.instance() or QApplication([])  # noqa: F841 - kept alive
     settings = QSettings(str(Path("/tmp") / "carpal-bench-gui.ini"), QSettings.Format.IniFormat)

@@ -47,10 +47,10 @@ DEFAULT_MESHES = [
 
 def child(path: str, repeats: int, level: float) -> dict:
     sys.path.insert(0, str(ROOT))
-    from denoise import Topology, add_noise
-    from denoise.io import read_mesh
-    from denoise.method import PAPER, OursSolver
-    from denoise.runtime import limit_blas_threads
+    from carpal_denoise import Topology, add_noise
+    from carpal_denoise.mesh.io import read_mesh
+    from carpal_denoise.method.algorithm import PAPER, OursSolver
+    from carpal_denoise.runtime import limit_blas_threads
 
     limit_blas_threads()  # one BLAS thread unless OPENBLAS_NUM_THREADS says otherwise, as the CLI
 

@@ -31,7 +31,7 @@ DATA = ROOT.parent / "shared" / "data"
 def run_child(mesh: Path, method: str, noise: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "row.csv"
-        cmd = [sys.executable, "-m", "denoise.cli", "run", str(mesh), "--noise", str(noise),
+        cmd = [sys.executable, "-m", "carpal_denoise", "run", str(mesh), "--noise", str(noise),
                "--method", method, "--csv", str(out), "--quiet"]
         t0 = time.perf_counter()
         before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
@@ -66,8 +66,8 @@ def peak_rss_of(mesh: Path, method: str, noise: float) -> dict:
 
 
 def yield_gaps(mesh: Path, method: str, noise: float) -> tuple[float, int, float]:
-    from denoise.pipeline import load_case
-    from denoise.registry import get_method
+    from carpal_denoise.evaluation.pipeline import load_case
+    from carpal_denoise.registry import get_method
 
     case = load_case(mesh, noise=noise, seed=0)
     gen = get_method(method).steps(case.noisy, case.F, topology=case.topology)
@@ -92,7 +92,7 @@ def main() -> int:
     ap.add_argument("--noise", type=float, default=0.5)
     ap.add_argument("--skip-large", action="store_true")
     args = ap.parse_args()
-    from denoise.registry import method_names
+    from carpal_denoise.registry import method_names
 
     methods = method_names() if args.methods == "all" else args.methods.split(",")
     print(f"## Cancellation latency on {args.bone.name} (longest gap between yields)\n")

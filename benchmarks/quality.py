@@ -2,7 +2,7 @@
 
 Every run injects ``add_noise(V, F, level, model=..., seed=s)`` into a clean mesh, runs
 one registered method (its ``default`` preset unless ``--set`` overrides a parameter) and
-measures it against the clean mesh with :func:`denoise.metrics.compute_metrics`.  Nothing
+measures it against the clean mesh with :func:`carpal_denoise.evaluation.metrics.compute_metrics`.  Nothing
 here knows about any particular method: the list comes from the registry.
 
 Timing.  ``seconds`` (cold) is the method's own time (:attr:`Result.seconds`) on a fresh
@@ -42,11 +42,11 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from denoise.geometry import Topology  # noqa: E402
-from denoise.io import read_mesh  # noqa: E402
-from denoise.mesh import MeshError  # noqa: E402
-from denoise.pipeline import CSV_COLUMNS, format_row, make_case, row_for  # noqa: E402
-from denoise.registry import get_method, method_names  # noqa: E402
+from carpal_denoise.evaluation.pipeline import CSV_COLUMNS, format_row, make_case, row_for  # noqa: E402
+from carpal_denoise.mesh.io import read_mesh  # noqa: E402
+from carpal_denoise.mesh.topology import Topology  # noqa: E402
+from carpal_denoise.mesh.validate import MeshError  # noqa: E402
+from carpal_denoise.registry import get_method, method_names  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 DEFAULT_MESHES = str(DATA / "bones" / "ControlSample1_R_*.ply")
@@ -92,7 +92,7 @@ def warm_up(methods, sets) -> None:
     """
     import numpy as np
 
-    from denoise.noise import add_noise
+    from carpal_denoise.evaluation.noise import add_noise
 
     t = (1.0 + 5**0.5) / 2.0
     V = np.array([[-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0], [0, -1, t], [0, 1, t],

@@ -43,9 +43,9 @@ EVAL_SEEDS = (0, 1, 2)
 
 
 def load(path):
-    from denoise import Topology
-    from denoise.io import read_mesh
-    from denoise.method import OursSolver
+    from carpal_denoise import Topology
+    from carpal_denoise.mesh.io import read_mesh
+    from carpal_denoise.method.algorithm import OursSolver
 
     V, F = read_mesh(path)
     topo = Topology(F, len(V))
@@ -53,8 +53,8 @@ def load(path):
 
 
 def score(case, params) -> tuple[float, float]:
-    from denoise import compute_metrics
-    from denoise.method import OURS
+    from carpal_denoise import compute_metrics
+    from carpal_denoise.method.algorithm import OURS
 
     V, F, topo, solver, N = case
     values = OURS.resolve("paper", params)
@@ -64,7 +64,7 @@ def score(case, params) -> tuple[float, float]:
 
 
 def cases(paths, seeds):
-    from denoise import add_noise
+    from carpal_denoise import add_noise
 
     out = {}
     for path in paths:
@@ -206,8 +206,8 @@ def search(args) -> int:
 
 
 def evaluate(args) -> int:
-    from denoise import compute_metrics
-    from denoise.method import PRESETS
+    from carpal_denoise import compute_metrics
+    from carpal_denoise.method.algorithm import PRESETS
 
     named = {
         "paper": PRESETS["paper"],
@@ -261,8 +261,8 @@ def oracle_space():
 def diagnose(args) -> int:
     """How far the ``default`` family can go: the best strength chosen per case (an
     oracle that sees the clean mesh) and the error of smoothing the clean mesh itself."""
-    from denoise import compute_metrics
-    from denoise.method import PRESETS
+    from carpal_denoise import compute_metrics
+    from carpal_denoise.method.algorithm import PRESETS
 
     data = cases([DATA / "bones" / f"ControlSample1_R_{b}.ply" for b in BONES], (TUNE_SEED,))
     grid = oracle_space()

@@ -16,26 +16,28 @@ so that long runs report progress and can be abandoned at the next ``yield``
 (``generator.close()``).  :meth:`Method.run` drains it; :meth:`Method.steps` hands the
 generator to a caller (the GUI worker) that wants the progress.
 
-Methods live in ``denoise.method`` (the paper's) and in the modules of the
-``baselines`` package; every public module there is imported on first use and
-registers its methods with :func:`register`.
+Methods are found through the entry-point group ``carpal_denoise.methods``: each entry
+point names a :class:`Method` object (``module:attribute``).  This package's own methods
+(``none``, ``ours`` and the baselines) are declared there too, so a separately installed
+package adds a method the same way (see ``docs/plugins.md``).  Entry points are loaded on
+first use; one that fails to load is reported by :func:`load_errors` and a
+:class:`PluginWarning`, and the others keep working.
 """
 
 from __future__ import annotations
 
-import importlib
 import json
 import math
-import pkgutil
 import time
+import warnings
 from collections.abc import Callable, Generator, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from .geometry import Topology
-from .mesh import MeshError, as_mesh
+from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.mesh.validate import MeshError, as_mesh
 
 __all__ = [
     "Param",
@@ -47,6 +49,9 @@ __all__ = [
     "get_method",
     "all_methods",
     "method_names",
+    "load_errors",
+    "PluginWarning",
+    "ENTRY_POINT_GROUP",
 ]
 
 _KINDS = ("float", "int", "bool", "choice")
@@ -306,12 +311,25 @@ class Method:
                 callback(progress)
 
 
+ENTRY_POINT_GROUP = "carpal_denoise.methods"
+
 _REGISTRY: dict[str, Method] = {}
 _LOADED = False
+_LOAD_ERRORS: dict[str, str] = {}
+
+
+class PluginWarning(UserWarning):
+    """A method's entry point could not be loaded; the other methods still work."""
 
 
 def register(method: Method) -> Method:
-    """Add a method; its name must be new."""
+    """Add a method; its name must be new.
+
+    Installed packages offer methods through the entry-point group
+    ``carpal_denoise.methods``; ``register`` adds one at run time (tests, notebooks).
+    """
+    if not isinstance(method, Method):
+        raise TypeError(f"register() takes a carpal_denoise.Method, got {type(method).__name__}")
     if method.name in _REGISTRY and _REGISTRY[method.name] is not method:
         raise ValueError(f"a method named {method.name!r} is registered already")
     _REGISTRY[method.name] = method
@@ -326,17 +344,41 @@ def unregister(name: str) -> Method:
     return _REGISTRY.pop(name)
 
 
+def load_errors() -> dict[str, str]:
+    """Entry points that failed to load: ``{entry point name: one-line reason}``."""
+    _load_providers()
+    return dict(_LOAD_ERRORS)
+
+
+def _load_entry_point(ep) -> None:
+    where = f"{ep.name} = {ep.value}"
+    try:
+        method = ep.load()
+    except Exception as exc:  # a broken plug-in must not take the others down
+        reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        _LOAD_ERRORS[ep.name] = f"{where}: {reason}"
+        return
+    if not isinstance(method, Method):
+        _LOAD_ERRORS[ep.name] = f"{where}: names a {type(method).__name__}, not a carpal_denoise.Method"
+        return
+    if method.name in _REGISTRY and _REGISTRY[method.name] is not method:
+        _LOAD_ERRORS[ep.name] = f"{where}: a method named {method.name!r} is registered already"
+        return
+    _REGISTRY[method.name] = method
+
+
 def _load_providers() -> None:
+    """Load every method of the entry-point group once, in entry-point order."""
     global _LOADED
     if _LOADED:
         return
     _LOADED = True
-    importlib.import_module("denoise.method")
-    import baselines
+    from importlib.metadata import entry_points
 
-    for info in pkgutil.iter_modules(baselines.__path__):
-        if not info.name.startswith("_"):
-            importlib.import_module(f"baselines.{info.name}")
+    for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+        _load_entry_point(ep)
+    for name, reason in _LOAD_ERRORS.items():
+        warnings.warn(f"method plug-in {name!r} failed to load ({reason})", PluginWarning, stacklevel=3)
 
 
 def all_methods() -> list[Method]:
@@ -364,11 +406,9 @@ def _identity(V, F, *, topology):
     return V.copy(), {"iterations": 0}
 
 
-register(
-    Method(
-        name="none",
-        label="None (input)",
-        summary="Returns its input unchanged; use it to export or measure the noisy mesh.",
-        iterate=_identity,
-    )
+NONE = Method(
+    name="none",
+    label="None (input)",
+    summary="Returns its input unchanged; use it to export or measure the noisy mesh.",
+    iterate=_identity,
 )

@@ -36,7 +36,7 @@ def limit_blas_threads() -> int:
 
 
 def product_threads() -> int:
-    """Threads that one large sparse product may use (:func:`denoise.solve.add_product`).
+    """Threads that one large sparse product may use (:func:`carpal_denoise.method.solve.add_product`).
 
     ``CARPAL_DENOISE_THREADS`` if set (``1`` turns the split off), else the smaller of
     2 and the number of CPUs.  Unlike OpenBLAS threads these are plain worker threads

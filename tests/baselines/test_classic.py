@@ -11,12 +11,12 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import ROOT, cube, grid_plane, icosphere
 
-from denoise.geometry import Topology, face_normals
-from denoise.metrics import compute_metrics, face_angle_error
-from denoise.noise import add_noise
-from denoise.registry import get_method
-from tests.conftest import ROOT, cube, grid_plane, icosphere
+from carpal_denoise.evaluation.metrics import compute_metrics, face_angle_error
+from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.mesh.topology import Topology, face_normals
+from carpal_denoise.registry import get_method
 
 CLASSIC = ["laplacian", "taubin", "bilateral", "bnf", "implicit-laplacian"]
 
@@ -54,9 +54,10 @@ def test_open3d_parameter_names():
 
 def test_open3d_is_imported_lazily():
     code = (
-        "import sys; import denoise.registry as r; r.all_methods(); "
-        "import baselines.open3d_smoothing, baselines.bilateral, baselines.bnf, "
-        "baselines.implicit_laplacian, baselines._common; "
+        "import sys; import carpal_denoise.registry as r; r.all_methods(); "
+        "import carpal_denoise.baselines.open3d_smoothing, carpal_denoise.baselines.bilateral, "
+        "carpal_denoise.baselines.bnf, carpal_denoise.baselines.implicit_laplacian, "
+        "carpal_denoise.baselines._common; "
         "sys.exit(1 if 'open3d' in sys.modules else 0)"
     )
     done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
@@ -207,7 +208,7 @@ def test_bnf_fixed_boundary_keeps_boundary():
 
 
 def test_implicit_laplacian_solves_its_system():
-    from baselines.implicit_laplacian import fairing_matrix
+    from carpal_denoise.baselines.implicit_laplacian import fairing_matrix
 
     V, F = icosphere(2)
     Vn = add_noise(V, F, 0.5, seed=13)
@@ -262,7 +263,7 @@ def test_robust_on_awkward_mesh(name):
 
 # -------------------------------------------------------------- _common
 def test_match_normals_recovers_shape_from_clean_normals():
-    from baselines._common import match_normals
+    from carpal_denoise.baselines._common import match_normals
 
     V, F = cube(8)
     Vn = add_noise(V, F, 0.3, seed=15)
@@ -274,7 +275,7 @@ def test_match_normals_recovers_shape_from_clean_normals():
 
 
 def test_face_neighbourhood_structure():
-    from baselines._common import face_neighbourhood
+    from carpal_denoise.baselines._common import face_neighbourhood
 
     V, F = icosphere(1)
     topo = Topology(F, len(V))
@@ -295,7 +296,7 @@ def test_face_neighbourhood_structure():
 
 
 def test_vertex_rings_match_adjacency():
-    from baselines._common import vertex_rings
+    from carpal_denoise.baselines._common import vertex_rings
 
     V, F = icosphere(2)
     topo = Topology(F, len(V))
@@ -311,7 +312,7 @@ def test_vertex_rings_match_adjacency():
 
 @pytest.mark.parametrize("mesh", ["sphere", "cube", "plane", "awkward"])
 def test_edge_adjacent_face_pairs_match_topology(mesh):
-    from baselines._common import edge_adjacent_face_pairs
+    from carpal_denoise.baselines._common import edge_adjacent_face_pairs
 
     V, F = {"sphere": lambda: icosphere(2), "cube": lambda: cube(5),
             "plane": lambda: grid_plane(6), "awkward": _awkward}[mesh]()
@@ -323,7 +324,7 @@ def test_edge_adjacent_face_pairs_match_topology(mesh):
 def test_normal_matcher_step_formula():
     """Lifting one vertex of a flat grid by delta: every face around it has centroid
     height delta/3 and target normal +z, so one step moves it by -2/3 delta (Eq. 10)."""
-    from baselines._common import NormalMatcher
+    from carpal_denoise.baselines._common import NormalMatcher
 
     V, F = grid_plane(7)
     topo = Topology(F, len(V))
@@ -344,8 +345,8 @@ def test_normal_matcher_step_formula():
 def test_block_pcg_stopping_rule_and_spsolve_agreement():
     import scipy.sparse.linalg as spla
 
-    from baselines.implicit_laplacian import block_pcg, fairing_matrix
-    from denoise.mesh import MeshError
+    from carpal_denoise.baselines.implicit_laplacian import block_pcg, fairing_matrix
+    from carpal_denoise.mesh.validate import MeshError
 
     V, F = icosphere(3)
     Vn = add_noise(V, F, 0.5, seed=16)

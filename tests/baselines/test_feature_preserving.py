@@ -10,14 +10,14 @@ from collections import deque
 
 import numpy as np
 import pytest
+from conftest import cube, grid_plane, icosphere
 
 from baselines import _guided
-from baselines._common import NormalMatcher
-from denoise.geometry import Topology, face_normals, vertex_normals
-from denoise.metrics import face_angle_error
-from denoise.noise import add_noise
-from denoise.registry import get_method
-from tests.conftest import cube, grid_plane, icosphere
+from carpal_denoise.baselines._common import NormalMatcher
+from carpal_denoise.evaluation.metrics import face_angle_error
+from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.mesh.topology import Topology, face_normals, vertex_normals
+from carpal_denoise.registry import get_method
 
 METHODS = ("gnf", "rmd", "msal")
 
@@ -286,7 +286,7 @@ def test_gnf_guidance_picks_flat_patch_next_to_edge(box):
     # side's normal as guidance, even when it touches an edge of the cube
     V, F = box
     topo = Topology(F, len(V))
-    from baselines.gnf import guidance_normals
+    from carpal_denoise.baselines.gnf import guidance_normals
 
     N = face_normals(V, F)
     G = guidance_normals(N, np.full(len(F), 1.0), topo)

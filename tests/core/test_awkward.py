@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from conftest import grid_plane, icosphere, shared_mesh
 
-from denoise.io import read_mesh
-from denoise.noise import add_noise
-from denoise.registry import all_methods
+from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.mesh.io import read_mesh
+from carpal_denoise.registry import all_methods
 
 METHODS = [m.name for m in all_methods()]
 

@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from conftest import icosphere
 
-import denoise.bench as bench
-from denoise.bench import BenchConfig, Record, run_bench, summary_latex, summary_markdown
-from denoise.io import write_mesh
-from denoise.mesh import MeshError
-from denoise.pipeline import CSV_COLUMNS, evaluate, load_case
-from denoise.session import parse_methods
-from denoise.tune import TUNE_SEED
+import carpal_denoise.experiments.bench as bench
+from carpal_denoise.evaluation.pipeline import CSV_COLUMNS, evaluate, load_case
+from carpal_denoise.experiments.bench import BenchConfig, Record, run_bench, summary_latex, summary_markdown
+from carpal_denoise.experiments.session import parse_methods
+from carpal_denoise.experiments.tune import TUNE_SEED
+from carpal_denoise.mesh.io import write_mesh
+from carpal_denoise.mesh.validate import MeshError
 
 CHEAP = "none,ours"
 
@@ -28,7 +28,7 @@ def meshes(tmp_path):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "denoise.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "carpal_denoise", *map(str, args)],
                           capture_output=True, text=True)
 
 

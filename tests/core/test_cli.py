@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from conftest import icosphere
 
-from denoise.cli import main
-from denoise.io import read_mesh, write_mesh
-from denoise.noise import add_noise
-from denoise.pipeline import CSV_COLUMNS
+from carpal_denoise.cli.main import main
+from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.evaluation.pipeline import CSV_COLUMNS
+from carpal_denoise.mesh.io import read_mesh, write_mesh
 
 
 @pytest.fixture
@@ -20,7 +20,7 @@ def sphere_file(tmp_path):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "denoise.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "carpal_denoise", *map(str, args)],
                           capture_output=True, text=True)
 
 

@@ -10,10 +10,10 @@ FORBIDDEN = ("PySide6", "pyvista", "pyvistaqt", "vtk", "vtkmodules", "open3d", "
 
 
 @pytest.mark.parametrize("stmt", [
-    "import denoise",
-    "import baselines",
-    "import denoise.cli, denoise.pipeline, denoise.io",
-    "import denoise.registry as r; r.all_methods()",
+    "import carpal_denoise",
+    "import carpal_denoise.baselines",
+    "import carpal_denoise.cli.main, carpal_denoise.evaluation.pipeline, carpal_denoise.mesh.io",
+    "import carpal_denoise.registry as r; r.all_methods()",
 ])
 def test_core_imports_no_gui_or_vtk(stmt):
     code = f"{stmt}\nimport sys, json\nprint(json.dumps(sorted(sys.modules)))"

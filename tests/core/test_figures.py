@@ -9,7 +9,8 @@ import pytest
 import scipy.sparse as sp
 from conftest import icosphere
 
-from denoise.figures import (
+from carpal_denoise.evaluation.pipeline import make_case
+from carpal_denoise.experiments.figures import (
     choose_inset,
     face_normal_errors,
     figure_errors,
@@ -17,21 +18,21 @@ from denoise.figures import (
     make_figures,
     normalized_laplacian,
 )
-from denoise.geometry import Topology
-from denoise.io import write_mesh
-from denoise.method import OURS, OursSolver
-from denoise.pipeline import make_case
+from carpal_denoise.mesh.io import write_mesh
+from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.method.algorithm import OURS, OursSolver
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "denoise.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "carpal_denoise", *map(str, args)],
                           capture_output=True, text=True)
 
 
 def test_importing_figures_loads_no_plotting_library():
-    code = ("import denoise, denoise.figures, denoise.bench, denoise.tune, denoise.session, sys, json\n"
+    code = ("import carpal_denoise, carpal_denoise.experiments.figures, carpal_denoise.experiments.bench, "
+            "carpal_denoise.experiments.tune, carpal_denoise.experiments.session, sys, json\n"
             "print(json.dumps(sorted(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     loaded = json.loads(out.stdout.strip().splitlines()[-1])

@@ -1,8 +1,8 @@
 import numpy as np
 from conftest import grid_plane, icosphere
 
-from denoise.geometry import Topology, face_areas, face_normals, triangle_quality, vertex_normals
-from denoise.mesh import mesh_report
+from carpal_denoise.mesh.topology import Topology, face_areas, face_normals, triangle_quality, vertex_normals
+from carpal_denoise.mesh.validate import mesh_report
 
 
 def test_topology_counts_on_closed_sphere():

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 from conftest import icosphere, shared_mesh
 
-from denoise.io import MeshWarning, atomic_write, read_mesh, write_mesh
-from denoise.mesh import MeshError
+from carpal_denoise.mesh.io import MeshWarning, atomic_write, read_mesh, write_mesh
+from carpal_denoise.mesh.validate import MeshError
 
 
 @pytest.fixture
@@ -209,8 +209,8 @@ def test_full_disk_is_a_clear_error_and_keeps_the_old_file(tmp_path):
 import resource, signal, sys
 sys.path.insert(0, 'tests')
 from conftest import icosphere
-from denoise.io import write_mesh
-from denoise.mesh import MeshError
+from carpal_denoise.mesh.io import write_mesh
+from carpal_denoise.mesh.validate import MeshError
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
 resource.setrlimit(resource.RLIMIT_FSIZE, (4096, 4096))
 try:
@@ -229,7 +229,7 @@ def test_killed_export_leaves_no_partial_file(tmp_path):
     dest = tmp_path / "table.csv"
     code = f"""
 import os, sys, time
-from denoise.io import atomic_write
+from carpal_denoise.mesh.io import atomic_write
 with atomic_write({str(dest)!r}, mode="w") as fh:
     fh.write("half a table" * 1000)
     fh.flush()

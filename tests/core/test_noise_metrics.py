@@ -2,10 +2,15 @@ import numpy as np
 import pytest
 from conftest import cube, grid_plane, icosphere
 
-from denoise.geometry import Topology, face_areas, face_normals, vertex_normals
-from denoise.mesh import MeshError
-from denoise.metrics import compute_metrics, face_angle_error, face_normal_error, mean_quality
-from denoise.noise import NOISE_MODELS, add_noise
+from carpal_denoise.evaluation.metrics import (
+    compute_metrics,
+    face_angle_error,
+    face_normal_error,
+    mean_quality,
+)
+from carpal_denoise.evaluation.noise import NOISE_MODELS, add_noise
+from carpal_denoise.mesh.topology import Topology, face_areas, face_normals, vertex_normals
+from carpal_denoise.mesh.validate import MeshError
 
 
 @pytest.fixture(scope="module")

@@ -7,11 +7,11 @@ import pytest
 import scipy.sparse as sp
 from conftest import cube, grid_plane, icosphere
 
-from denoise import Topology, add_noise, get_method
-from denoise.balancing import knight_ruiz, sinkhorn_knopp
-from denoise.kernel import KernelGraph, bandwidth
-from denoise.method import PAPER, PRESETS, OursSolver, denoise
-from denoise.solve import cg
+from carpal_denoise import Topology, add_noise, get_method
+from carpal_denoise.method.algorithm import PAPER, PRESETS, OursSolver, denoise
+from carpal_denoise.method.balancing import knight_ruiz, sinkhorn_knopp
+from carpal_denoise.method.kernel import KernelGraph, bandwidth
+from carpal_denoise.method.solve import cg
 
 RNG_SEED = 20240611
 
@@ -377,7 +377,7 @@ def test_registry_run_generator_and_shared_precompute():
 def test_default_denoises_and_feedback_limits_shrinkage():
     V, F = icosphere(3)
     N = add_noise(V, F, 0.5, seed=4)
-    from denoise import compute_metrics
+    from carpal_denoise import compute_metrics
 
     e_noisy = compute_metrics(V, N, F).Eo_deg
     U, _ = denoise(N, F, preset="default")
@@ -391,8 +391,8 @@ def test_default_denoises_and_feedback_limits_shrinkage():
 def test_real_bone_paper_barely_denoises_default_does():
     from conftest import shared_mesh
 
-    from denoise import compute_metrics
-    from denoise.io import read_mesh
+    from carpal_denoise import compute_metrics
+    from carpal_denoise.mesh.io import read_mesh
 
     V, F = read_mesh(shared_mesh("bones/ControlSample1_R_Scaphoid.ply"))
     N = add_noise(V, F, 0.5, model="normal", seed=0)
@@ -448,7 +448,7 @@ def test_steps_yield_inside_iterations_without_changing_the_result():
 
 
 def test_cg_block_steps_known_residual_and_yields():
-    from denoise.solve import cg_block_steps
+    from carpal_denoise.method.solve import cg_block_steps
 
     rng = np.random.default_rng(RNG_SEED + 9)
     n = 80
@@ -476,7 +476,7 @@ def test_cg_block_steps_known_residual_and_yields():
 
 @pytest.mark.parametrize("reorder", [False, True])
 def test_vertex_normals_and_normal_kernel_against_a_direct_formula(reorder):
-    from denoise.kernel import edge_similarity
+    from carpal_denoise.method.kernel import edge_similarity
 
     V, F, iso, _ = awkward_mesh()  # degenerate and duplicate faces, isolated vertices
     N = add_noise(V, F, 0.3, model="gaussian", seed=5)
@@ -507,7 +507,7 @@ def test_vertex_normals_and_normal_kernel_against_a_direct_formula(reorder):
 def test_sorting_networks_sort_every_zero_one_input():
     import itertools
 
-    from denoise.kernel import NETWORK_MAX, sorting_network
+    from carpal_denoise.method.kernel import NETWORK_MAX, sorting_network
 
     assert len(sorting_network(6)) == 12  # the optimum for the common valence
     for k in range(1, NETWORK_MAX + 1):
@@ -525,7 +525,7 @@ def test_sorting_networks_sort_every_zero_one_input():
 
 @pytest.mark.parametrize("k", [1, 2, 3, 4, 5, 6, 7, 8, 9, 12, 16, 17, 23])
 def test_block_mad_equals_numpy_median(k):
-    from denoise.kernel import _mad_in_place
+    from carpal_denoise.method.kernel import _mad_in_place
 
     rng = np.random.default_rng(RNG_SEED + k)
     X = rng.random((k, 500))
@@ -540,7 +540,7 @@ def test_block_mad_equals_numpy_median(k):
 
 # ------------------------------------------------- products into buffers, KR box
 def test_add_product_equals_matmul():
-    from denoise.solve import add_product
+    from carpal_denoise.method.solve import add_product
 
     A = random_symmetric(300, 0.02, RNG_SEED + 11)
     rng = np.random.default_rng(RNG_SEED + 11)
@@ -555,7 +555,7 @@ def test_add_product_equals_matmul():
 
 @pytest.mark.parametrize("threads", [2, 3])
 def test_split_product_is_bit_identical(monkeypatch, threads):
-    import denoise.solve as solve
+    import carpal_denoise.method.solve as solve
 
     A = random_symmetric(300, 0.02, RNG_SEED + 13)
     rng = np.random.default_rng(RNG_SEED + 13)
@@ -569,7 +569,7 @@ def test_split_product_is_bit_identical(monkeypatch, threads):
 
 
 def test_split_products_leave_ours_bit_identical(monkeypatch):
-    import denoise.solve as solve
+    import carpal_denoise.method.solve as solve
 
     _, N, F = noisy_sphere(sub=3)
     one, _ = denoise(N, F, preset="paper")
@@ -641,8 +641,8 @@ def test_abandoned_run_does_not_change_the_next_one():
 
 
 def test_knight_ruiz_work_buffers_and_true_final_residual():
-    from denoise.balancing import balance_steps
-    from denoise.solve import Workspace
+    from carpal_denoise.method.balancing import balance_steps
+    from carpal_denoise.method.solve import Workspace
 
     K = random_symmetric(300, 0.02, RNG_SEED)
     x_ref, info_ref = knight_ruiz(K, tol=1e-10)

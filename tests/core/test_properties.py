@@ -10,11 +10,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from denoise.io import WRITE_FORMATS, MeshWarning, read_mesh, write_mesh
-from denoise.mesh import MeshError, mesh_report
-from denoise.metrics import compute_metrics
-from denoise.noise import NOISE_MODELS, add_noise
-from denoise.registry import all_methods
+from carpal_denoise.evaluation.metrics import compute_metrics
+from carpal_denoise.evaluation.noise import NOISE_MODELS, add_noise
+from carpal_denoise.mesh.io import WRITE_FORMATS, MeshWarning, read_mesh, write_mesh
+from carpal_denoise.mesh.validate import MeshError, mesh_report
+from carpal_denoise.registry import all_methods
 
 coords = st.floats(-10, 10, allow_nan=False, allow_infinity=False, width=32)
 

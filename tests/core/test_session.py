@@ -10,11 +10,9 @@ import warnings
 import pytest
 from conftest import icosphere
 
-from denoise.cli import main
-from denoise.io import write_mesh
-from denoise.mesh import MeshError
-from denoise.pipeline import evaluate
-from denoise.session import (
+from carpal_denoise.cli.main import main
+from carpal_denoise.evaluation.pipeline import evaluate
+from carpal_denoise.experiments.session import (
     MethodSpec,
     Session,
     SessionWarning,
@@ -24,6 +22,8 @@ from denoise.session import (
     parse_methods,
     save_session,
 )
+from carpal_denoise.mesh.io import write_mesh
+from carpal_denoise.mesh.validate import MeshError
 
 
 @pytest.fixture
@@ -32,7 +32,7 @@ def sphere_file(tmp_path):
 
 
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "denoise.cli", *map(str, args)],
+    return subprocess.run([sys.executable, "-m", "carpal_denoise", *map(str, args)],
                           capture_output=True, text=True)
 
 

@@ -6,12 +6,12 @@ import numpy as np
 import pytest
 from conftest import icosphere
 
-import denoise.tune as tune_mod
-from denoise.mesh import MeshError
-from denoise.metrics import face_normal_error
-from denoise.pipeline import evaluate, make_case
-from denoise.registry import Method, Param, Progress, get_method
-from denoise.tune import TUNE_SEED, TuneResult, search_space, tune, tune_steps, tuning_case
+import carpal_denoise.experiments.tune as tune_mod
+from carpal_denoise.evaluation.metrics import face_normal_error
+from carpal_denoise.evaluation.pipeline import evaluate, make_case
+from carpal_denoise.experiments.tune import TUNE_SEED, TuneResult, search_space, tune, tune_steps, tuning_case
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.registry import Method, Param, Progress, get_method
 
 OPTIMUM = 0.37
 

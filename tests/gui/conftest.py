@@ -82,7 +82,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture
 def sphere_path(tmp_path) -> Path:
     """A 642-vertex icosphere written as PLY."""
-    from denoise.io import write_mesh
+    from carpal_denoise.mesh.io import write_mesh
 
     V, F = _root_fixtures().icosphere(3)
     return write_mesh(tmp_path / "sphere.ply", V, F)
@@ -103,7 +103,7 @@ SLOW_CLOSED: list[bool] = []  # one entry per finished or closed run: on the GUI
 
 def _slow_iterate(V, F, *, topology, steps, pause):
     """Laplacian smoothing with a pause per step: long enough to cancel."""
-    from denoise.registry import Progress
+    from carpal_denoise.registry import Progress
 
     A = topology.adjacency.astype(bool).astype(float)
     deg = np.maximum(np.asarray(A.sum(axis=1)).ravel(), 1.0)
@@ -126,8 +126,8 @@ def slow_method():
     Yields a namespace: ``method`` and ``closed`` (one bool per finished or closed
     run: whether that happened on the main thread).
     """
-    from denoise import registry
-    from denoise.registry import Method, Param
+    from carpal_denoise import registry
+    from carpal_denoise.registry import Method, Param
 
     m = Method(
         name=SLOW, label="Slow (test)", summary="test-only smoothing with pauses",

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from PySide6.QtCore import QSettings
 
-from app.main_window import MainWindow, ViewerOptions
-from app.state import SCAN_MODES, NoiseSettings
+from carpal_denoise.app.main_window import MainWindow, ViewerOptions
+from carpal_denoise.app.state import SCAN_MODES, NoiseSettings
 
 SLOW = "gui-test-slow"
 
@@ -115,7 +115,7 @@ def test_session_round_trip_reproduces_the_numbers(qtbot, tmp_path, sphere_path)
 
 
 def test_bad_session_gives_a_message(qtbot, tmp_path, sphere_path):
-    from denoise.mesh import MeshError
+    from carpal_denoise.mesh.validate import MeshError
 
     win = window(qtbot, tmp_path, sphere_path, methods="none")
     bad = tmp_path / "bad.json"
@@ -126,7 +126,7 @@ def test_bad_session_gives_a_message(qtbot, tmp_path, sphere_path):
 
 # ------------------------------------------------------------------------ real scans
 def test_real_scan_shows_displacement_and_q_only(qtbot, tmp_path, sphere_path):
-    from app.table import COLUMNS
+    from carpal_denoise.app.table import COLUMNS
 
     win = window(qtbot, tmp_path, sphere_path, methods="laplacian", scan=True)
     st = win.state
@@ -255,7 +255,7 @@ BAD_KINDS = ("empty", "random-bytes", "truncated-ply", "truncated-stl", "nan-coo
 @pytest.fixture(scope="module")
 def shared_window(qapp, tmp_path_factory):
     """One window for every bad file (each case checks it is still usable)."""
-    from denoise.io import write_mesh
+    from carpal_denoise.mesh.io import write_mesh
 
     tmp = tmp_path_factory.mktemp("bad")
     import importlib.util
@@ -343,8 +343,8 @@ def test_close_mid_run_leaves_no_thread(qtbot, tmp_path, sphere_path, slow_metho
 # ------------------------------------------------------------------------ big meshes
 def test_big_mesh_draws_proxies_while_the_camera_moves(qtbot, tmp_path, sphere_path, monkeypatch):
     """A real mouse drag on the interactor swaps in the coarse proxies, then back."""
-    import app.views as views
-    from app.views import cluster_proxy
+    import carpal_denoise.app.views as views
+    from carpal_denoise.app.views import cluster_proxy
 
     monkeypatch.setattr(views, "LOD_FACES", 100)  # the 1280-face sphere counts as big
     monkeypatch.setattr(views, "LOD_VERTICES", 80)
@@ -393,7 +393,7 @@ def test_scan_session_reloads_as_a_scan(qtbot, tmp_path, sphere_path):
 
 
 def test_big_mesh_report_follows_the_first_frame(qtbot, tmp_path, sphere_path, monkeypatch):
-    import app.state as state
+    import carpal_denoise.app.state as state
 
     monkeypatch.setattr(state, "REPORT_LATER_FACES", 100)  # the sphere counts as big
     win = window(qtbot, tmp_path, sphere_path, methods="none", wait=False)

@@ -20,8 +20,8 @@ def test_state_and_workers_jobs_do_not_import_qt():
 
 
 def test_default_slots_follow_the_registry():
-    from app.state import default_slots
-    from denoise.registry import all_methods
+    from carpal_denoise.app.state import default_slots
+    from carpal_denoise.registry import all_methods
 
     slots = default_slots()
     assert slots[0].key == "noisy"
@@ -34,9 +34,9 @@ def test_default_slots_follow_the_registry():
 
 
 def test_slot_overrides_and_method_spec():
-    from app.state import Slot, default_slots, parse_method_spec
-    from denoise.mesh import MeshError
-    from denoise.registry import all_methods
+    from carpal_denoise.app.state import Slot, default_slots, parse_method_spec
+    from carpal_denoise.mesh.validate import MeshError
+    from carpal_denoise.registry import all_methods
 
     m = next(m for m in all_methods() if any(p.kind == "float" for p in m.params))
     p = next(p for p in m.params if p.kind == "float")
@@ -55,7 +55,7 @@ def test_slot_overrides_and_method_spec():
 
 
 def test_grid_shape_fits_every_view():
-    from app.state import grid_shape
+    from carpal_denoise.app.state import grid_shape
 
     for n in range(1, 20):
         r, c = grid_shape(n)
@@ -65,7 +65,7 @@ def test_grid_shape_fits_every_view():
 def test_table_sorts_and_highlights_the_best(qtbot):
     from PySide6.QtCore import Qt
 
-    from app.table import COLUMNS, RAW_ROLE, MetricTable, MetricTableModel
+    from carpal_denoise.app.table import COLUMNS, RAW_ROLE, MetricTable, MetricTableModel
 
     model = MetricTableModel()
     view = MetricTable(model)

@@ -15,10 +15,10 @@ import pytest
 from PySide6.QtCore import QMimeData, QPointF, QSettings, Qt, QUrl
 from PySide6.QtGui import QDropEvent
 
-from app.main_window import MainWindow, ViewerOptions
-from app.state import NoiseSettings
-from denoise.pipeline import CSV_COLUMNS, evaluate, load_case
-from denoise.registry import all_methods
+from carpal_denoise.app.main_window import MainWindow, ViewerOptions
+from carpal_denoise.app.state import NoiseSettings
+from carpal_denoise.evaluation.pipeline import CSV_COLUMNS, evaluate, load_case
+from carpal_denoise.registry import all_methods
 
 SLOW = "gui-test-slow"
 ROOT = Path(__file__).resolve().parents[2]
@@ -257,7 +257,7 @@ def test_bad_file_at_start_leaves_an_open_hint_and_a_usable_window(qtbot, tmp_pa
 
 
 def test_drop_a_file_opens_it(qtbot, tmp_path, sphere_path):
-    from denoise.io import write_mesh
+    from carpal_denoise.mesh.io import write_mesh
 
     win = make_window(qtbot, tmp_path, sphere_path, methods="none")
     other = write_mesh(tmp_path / "flat.obj", *_plane())
@@ -281,7 +281,7 @@ def _plane():
 
 
 def test_cancel_stops_the_run(qtbot, tmp_path, sphere_path, slow_method):
-    from denoise.registry import get_method
+    from carpal_denoise.registry import get_method
 
     get_method(SLOW)  # registered
     win = make_window(qtbot, tmp_path, sphere_path, methods=SLOW)
@@ -328,7 +328,7 @@ def test_enable_disable_changes_the_grid(qtbot, tmp_path, sphere_path):
 
 def test_script_mode_matches_cli(tmp_path, sphere_path):
     """``carpal-denoise view … --exit-after-export`` writes what ``run`` measures."""
-    from denoise.cli import main as cli_main
+    from carpal_denoise.cli.main import main as cli_main
 
     method = fast_methods().split(",")[0]
     shot, table = tmp_path / "shot.png", tmp_path / "gui.csv"
@@ -368,7 +368,7 @@ def test_script_mode_bad_file_exits_with_status_2(tmp_path, bad_path):
 
 
 def test_export_meshes_writes_every_result(qtbot, tmp_path, sphere_path):
-    from denoise.io import read_mesh
+    from carpal_denoise.mesh.io import read_mesh
 
     win = make_window(qtbot, tmp_path, sphere_path, methods=fast_methods())
     out = tmp_path / "meshes"
@@ -408,7 +408,7 @@ def test_camera_shortcuts(qtbot, tmp_path, sphere_path):
 def test_first_view_frames_a_long_mesh_along_its_principal_axes(qtbot, tmp_path):
     from conftest import icosphere
 
-    from denoise.io import write_mesh
+    from carpal_denoise.mesh.io import write_mesh
 
     V, F = icosphere(3)
     V = V * [4.0, 1.0, 0.3]  # long in x, thin in z

@@ -9,8 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import Topology, vertex_normals
-from .mesh import MeshError, as_mesh
+from carpal_denoise.mesh.topology import Topology, vertex_normals
+from carpal_denoise.mesh.validate import MeshError, as_mesh
 
 __all__ = ["NOISE_MODELS", "add_noise", "noise_sigma"]
 

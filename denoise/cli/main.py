@@ -10,17 +10,51 @@ import argparse
 import os
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
-from .mesh import MeshError
-from .runtime import limit_blas_threads
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.runtime import limit_blas_threads
 
 __all__ = ["main"]
 
 
 class UsageError(MeshError):
     """Wrong command-line usage (also exit status 2)."""
+
+
+COMMANDS_GROUP = "carpal_denoise.commands"
+
+
+@dataclass(frozen=True)
+class Command:
+    """A subcommand that another part of the project (or a plug-in) adds to the CLI.
+
+    Named by an entry point of the group ``carpal_denoise.commands``; ``main(argv)``
+    parses its own arguments and returns the exit status.  The core never imports it
+    by name: this is how the viewer's ``view`` reaches the command line.
+    """
+
+    name: str
+    help: str
+    main: Callable[[list[str]], int]
+
+
+def _plugin_commands() -> dict[str, Command]:
+    from importlib.metadata import entry_points
+
+    found = {}
+    for ep in entry_points(group=COMMANDS_GROUP):
+        try:
+            command = ep.load()
+        except Exception as exc:  # a broken plug-in must not take the CLI down
+            print(f"warning: command plug-in {ep.name!r} failed to load "
+                  f"({type(exc).__name__}: {exc})".splitlines()[0], file=sys.stderr)
+            continue
+        if isinstance(command, Command):
+            found[command.name] = command
+    return found
 
 
 class _Parser(argparse.ArgumentParser):
@@ -46,7 +80,7 @@ def _add_run(sub) -> None:
     g.add_argument("--noise", type=float, metavar="LEVEL",
                    help="inject noise of LEVEL x mean edge length into INPUT")
     g.add_argument("--clean", metavar="CLEAN", help="clean reference of an already noisy INPUT")
-    from .noise import NOISE_MODELS
+    from carpal_denoise.evaluation.noise import NOISE_MODELS
 
     p.add_argument("--noise-model", choices=list(NOISE_MODELS),
                    help="noise model (default: normal)")
@@ -66,8 +100,8 @@ def _add_run(sub) -> None:
 
 
 def _add_bench(sub) -> None:
-    from .noise import NOISE_MODELS
-    from .tune import DEFAULT_BUDGET, TUNE_SEED
+    from carpal_denoise.evaluation.noise import NOISE_MODELS
+    from carpal_denoise.experiments.tune import DEFAULT_BUDGET, TUNE_SEED
 
     p = sub.add_parser(
         "bench",
@@ -107,7 +141,8 @@ def _add_bench(sub) -> None:
 
 
 def _cmd_bench(args) -> int:
-    from .bench import (
+    from carpal_denoise.evaluation.pipeline import write_csv
+    from carpal_denoise.experiments.bench import (
         BenchConfig,
         config_from_session,
         run_bench,
@@ -115,9 +150,8 @@ def _cmd_bench(args) -> int:
         summary_latex,
         summary_markdown,
     )
-    from .pipeline import write_csv
-    from .session import compare_results, load_session, parse_methods, save_session
-    from .tune import DEFAULT_BUDGET
+    from carpal_denoise.experiments.session import compare_results, load_session, parse_methods, save_session
+    from carpal_denoise.experiments.tune import DEFAULT_BUDGET
 
     session = None
     if args.session is not None:
@@ -172,7 +206,7 @@ def _cmd_bench(args) -> int:
         write_csv(args.csv, result.rows, protect=inputs)
     text = summary_markdown(result)
     if args.summary:
-        from .io import atomic_write
+        from carpal_denoise.mesh.io import atomic_write
 
         body = summary_latex(result) if args.summary.lower().endswith(".tex") else text + "\n"
         with atomic_write(args.summary, protect=inputs, mode="w") as fh:
@@ -194,7 +228,7 @@ def _cmd_bench(args) -> int:
 
 
 def _add_figures(sub) -> None:
-    from .noise import NOISE_MODELS
+    from carpal_denoise.evaluation.noise import NOISE_MODELS
 
     p = sub.add_parser(
         "figures",
@@ -233,9 +267,9 @@ def _floats(text: str, count: int | None, what: str) -> list[float]:
 
 
 def _cmd_figures(args) -> int:
-    from .figures import make_figures
-    from .pipeline import load_case
-    from .session import parse_methods
+    from carpal_denoise.evaluation.pipeline import load_case
+    from carpal_denoise.experiments.figures import make_figures
+    from carpal_denoise.experiments.session import parse_methods
 
     inset = None
     if args.inset is not None:
@@ -277,8 +311,8 @@ def _parse_sets(method, items: Sequence[str]) -> dict:
 
 def _run_inputs(args):
     """Resolve INPUT, noise, method and parameters from the flags or from ``--session``."""
-    from .registry import get_method
-    from .session import MethodSpec, load_session
+    from carpal_denoise.experiments.session import MethodSpec, load_session
+    from carpal_denoise.registry import get_method
 
     if args.session is None:
         if args.input is None:
@@ -319,7 +353,7 @@ def _run_inputs(args):
 
 
 def _cmd_run(args) -> int:
-    from .pipeline import evaluate, load_case, write_csv
+    from carpal_denoise.evaluation.pipeline import evaluate, load_case, write_csv
 
     session, input_path, clean_path, noise, noise_model, seed, spec = _run_inputs(args)
     inputs = [input_path, clean_path]
@@ -350,13 +384,13 @@ def _cmd_run(args) -> int:
     row["preset"] = spec.row_preset
     protect = inputs
     if args.out:
-        from .io import write_mesh
+        from carpal_denoise.mesh.io import write_mesh
 
         write_mesh(args.out, result.U, case.F, protect=protect)
     if args.csv:
         write_csv(args.csv, [row], protect=protect)
     if session is not None and session.results:
-        from .session import compare_results
+        from carpal_denoise.experiments.session import compare_results
 
         matched, diffs = compare_results(session.results, [row])
         for d in diffs:
@@ -364,7 +398,7 @@ def _cmd_run(args) -> int:
         if matched and not diffs and not args.quiet:
             print(f"session: reproduced the stored result of {args.session}", file=sys.stderr)
     if args.save_session:
-        from .session import Session, save_session
+        from carpal_denoise.experiments.session import Session, save_session
 
         s = Session.for_run(input_path, methods=[spec], noise_level=noise, noise_model=noise_model,
                             seed=seed, clean=clean_path)
@@ -373,7 +407,7 @@ def _cmd_run(args) -> int:
     if not args.quiet:
         _print_row(row, truth=case.has_truth)
         if not case.has_truth:
-            from .bench import input_displacement
+            from carpal_denoise.experiments.bench import input_displacement
 
             d = input_displacement(case, result.U)
             print("  no ground truth (real scan): Q, timing and displacement from the input only")
@@ -383,7 +417,7 @@ def _cmd_run(args) -> int:
 
 
 def _check_writable_target(path: str, inputs, suffixes: Sequence[str] | None = None) -> None:
-    from .io import WRITE_FORMATS, check_destination
+    from carpal_denoise.mesh.io import WRITE_FORMATS, check_destination
 
     dest = check_destination(path, protect=inputs)
     allowed = tuple(suffixes) if suffixes is not None else WRITE_FORMATS + (".csv",)
@@ -404,7 +438,7 @@ def _print_row(row: dict, *, truth: bool = True) -> None:
 
 
 def _cmd_methods(args) -> int:
-    from .registry import all_methods
+    from carpal_denoise.registry import all_methods
 
     for m in all_methods():
         print(f"{m.name} — {m.label}")
@@ -426,8 +460,8 @@ def _cmd_methods(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    from .io import read_mesh
-    from .mesh import mesh_report
+    from carpal_denoise.mesh.io import read_mesh
+    from carpal_denoise.mesh.validate import mesh_report
 
     V, F = read_mesh(args.mesh)
     print(f"file: {args.mesh}")
@@ -436,18 +470,12 @@ def _cmd_info(args) -> int:
     return 0
 
 
-def _cmd_view(args, rest: list[str]) -> int:
-    from app.__main__ import main as view_main
-
-    return int(view_main(rest) or 0)
-
-
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(commands: dict[str, Command] | None = None) -> argparse.ArgumentParser:
     parser = _Parser(
         prog="carpal-denoise",
         description="Feature-preserving bone surface denoising and its baselines.",
     )
-    from . import __version__
+    from carpal_denoise import __version__
 
     parser.add_argument("--version", action="version", version=f"carpal-denoise {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
@@ -457,8 +485,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("methods", help="list every method, its presets and parameters")
     p = sub.add_parser("info", help="report a mesh's size and defects")
     p.add_argument("mesh", metavar="MESH")
-    sub.add_parser("view", help="open the comparison viewer (see `carpal-denoise view --help`)",
-                   add_help=False)
+    for command in (commands or {}).values():
+        sub.add_parser(command.name, help=command.help, add_help=False)
     return parser
 
 
@@ -475,10 +503,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _silence_vtk()
     limit_blas_threads()
-    parser = build_parser()
+    commands = _plugin_commands()
+    parser = build_parser(commands)
     try:
-        if argv and argv[0] == "view":
-            return _cmd_view(None, argv[1:])
+        if argv and argv[0] in commands:
+            return int(commands[argv[0]].main(argv[1:]) or 0)
         args = parser.parse_args(argv)
         if args.command is None:
             parser.print_help()

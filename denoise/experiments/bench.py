@@ -1,9 +1,9 @@
 """The benchmark behind ``carpal-denoise bench``: the paper's Tables 1 and 2, with statistics.
 
 Every mesh x noise level x evaluation seed x method runs through
-:func:`denoise.pipeline.evaluate` (so a bench row equals the ``run`` row of the same
+:func:`carpal_denoise.evaluation.pipeline.evaluate` (so a bench row equals the ``run`` row of the same
 input), in parallel worker processes.  Evaluation seeds are ``0 .. N-1``; tuning
-(``tune=True``) draws its noise with :data:`denoise.tune.TUNE_SEED` instead, and every
+(``tune=True``) draws its noise with :data:`carpal_denoise.experiments.tune.TUNE_SEED` instead, and every
 method is then reported twice: at its preset and tuned (CSV ``preset`` column
 ``tuned``; the ``params`` cell shows the values).
 
@@ -37,11 +37,11 @@ from functools import lru_cache
 
 import numpy as np
 
-from .mesh import MeshError
-from .pipeline import Case, evaluate, load_case
-from .registry import get_method
-from .session import MeshRef, MethodSpec, Session
-from .tune import DEFAULT_BUDGET, TUNE_SEED, TuneResult, search_space, tune
+from carpal_denoise.evaluation.pipeline import Case, evaluate, load_case
+from carpal_denoise.experiments.session import MeshRef, MethodSpec, Session
+from carpal_denoise.experiments.tune import DEFAULT_BUDGET, TUNE_SEED, TuneResult, search_space, tune
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.registry import get_method
 
 __all__ = [
     "BenchConfig",
@@ -71,7 +71,7 @@ class BenchConfig:
     methods : sequence of MethodSpec
     noise_model : str
     tune : bool
-        Also tune every method with parameters (see :mod:`denoise.tune`).
+        Also tune every method with parameters (see :mod:`carpal_denoise.experiments.tune`).
     tune_budget : int
         Evaluations per method, mesh and level.
     tune_seed : int
@@ -105,8 +105,8 @@ class BenchConfig:
 
     def validate(self) -> list[MeshRef]:
         """Check everything cheap before any work starts; return the mesh references."""
-        from .io import read_mesh
-        from .noise import NOISE_MODELS
+        from carpal_denoise.evaluation.noise import NOISE_MODELS
+        from carpal_denoise.mesh.io import read_mesh
 
         if not self.meshes:
             raise MeshError("no mesh given")
@@ -265,7 +265,7 @@ def _tune_job(job: dict) -> dict:
 def _one_product_thread() -> None:
     """Bench worker set-up: the workers already fill the cores, so no split products
     (unless ``CARPAL_DENOISE_THREADS`` says otherwise)."""
-    from .runtime import THREADS_ENV
+    from carpal_denoise.runtime import THREADS_ENV
 
     os.environ.setdefault(THREADS_ENV, "1")
 

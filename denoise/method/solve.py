@@ -39,7 +39,7 @@ except ImportError:  # pragma: no cover - another scipy layout: add_product uses
 
 __all__ = ["CGInfo", "Workspace", "add_product", "cg", "cg_block_steps"]
 
-from .runtime import product_threads
+from carpal_denoise.runtime import product_threads
 
 #: Rows per block of the views of :class:`_Columns`.
 _BLOCK_ROWS = 128
@@ -144,7 +144,7 @@ def add_product(A, X: np.ndarray, out: np.ndarray) -> np.ndarray:
     ``A @ X``) writing into ``out``, so that a solver reuses one output buffer
     instead of a new (page-faulted) array per product; ``out`` zeroed first gives
     exactly ``A @ X``.  A matrix with at least :data:`SPLIT_MIN_NNZ` stored entries is
-    split into row blocks of equal size run in :func:`denoise.runtime.product_threads`
+    split into row blocks of equal size run in :func:`carpal_denoise.runtime.product_threads`
     threads (bit-identical: each row is summed by one thread in the same order).  Any
     other ``A`` goes through ``A @ X``.
     """

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.linalg.blas import daxpy
 
-from .solve import Workspace, _buffer, add_product
+from carpal_denoise.method.solve import Workspace, _buffer, add_product
 
 __all__ = ["BalanceInfo", "balance", "balance_steps", "knight_ruiz", "sinkhorn_knopp", "BALANCERS"]
 

@@ -18,12 +18,12 @@ from typing import Any
 
 import numpy as np
 
-from .geometry import Topology
-from .io import atomic_write, read_mesh
-from .mesh import MeshError, as_mesh
-from .metrics import compute_metrics
-from .noise import add_noise
-from .registry import Progress, Result, get_method
+from carpal_denoise.evaluation.metrics import compute_metrics
+from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.mesh.io import atomic_write, read_mesh
+from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.mesh.validate import MeshError, as_mesh
+from carpal_denoise.registry import Progress, Result, get_method
 
 __all__ = ["CSV_COLUMNS", "Case", "make_case", "load_case", "evaluate", "write_csv", "format_row"]
 

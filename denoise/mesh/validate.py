@@ -10,7 +10,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["MeshError", "MeshReport", "as_mesh", "mesh_report"]
+__all__ = ["MeshError", "MeshWarning", "MeshReport", "as_mesh", "mesh_report"]
+
+
+class MeshWarning(UserWarning):
+    """A file was read with a change the user should know of (e.g. polygons split)."""
 
 
 class MeshError(ValueError):
@@ -126,7 +130,7 @@ def mesh_report(V, F) -> MeshReport:
     pieces left after cutting at non-manifold edges (a mesh with a bow-tie vertex or a
     fin is one component but several patches).
     """
-    from .geometry import Topology, face_areas
+    from carpal_denoise.mesh.topology import Topology, face_areas
 
     V, F = as_mesh(V, F, allow_empty_faces=True)
     topo = Topology(F, len(V))

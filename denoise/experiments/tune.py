@@ -40,10 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from .mesh import MeshError
-from .metrics import face_normal_error
-from .noise import add_noise
-from .registry import Method, Param, Progress, get_method
+from carpal_denoise.evaluation.metrics import face_normal_error
+from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.registry import Method, Param, Progress, get_method
 
 __all__ = [
     "TUNE_SEED",
@@ -122,8 +122,8 @@ class TuneResult:
     objective: str = "Ef"
 
     def spec(self):
-        """A :class:`~denoise.session.MethodSpec` running the tuned values (label ``tuned``)."""
-        from .session import MethodSpec
+        """A :class:`~carpal_denoise.experiments.session.MethodSpec` of the tuned values (``tuned``)."""
+        from carpal_denoise.experiments.session import MethodSpec
 
         label = "tuned" if self.preset == "default" else f"{self.preset}+tuned"
         return MethodSpec(self.method, self.preset, dict(self.params), label)
@@ -193,7 +193,7 @@ def tuning_case(case, seed: int = TUNE_SEED):
     MeshError
         ``case`` has no clean mesh (a real scan): there is nothing to tune against.
     """
-    from .pipeline import Case
+    from carpal_denoise.evaluation.pipeline import Case
 
     if not case.has_truth:
         raise MeshError("tuning needs a clean mesh to measure Ef against; this input has none")
@@ -399,7 +399,7 @@ def tune(
     ----------
     method : str
         Registered method name.
-    case : denoise.pipeline.Case
+    case : carpal_denoise.evaluation.pipeline.Case
         The case being studied; it needs a clean mesh.  Its noise is re-drawn with
         ``seed`` (see :func:`tuning_case`), so the result is not fitted to its noise.
     preset : str
@@ -425,7 +425,7 @@ def tune(
 
     Examples
     --------
-    >>> from denoise.pipeline import make_case, evaluate                 # doctest: +SKIP
+    >>> from carpal_denoise.evaluation.pipeline import make_case, evaluate                 # doctest: +SKIP
     >>> case = make_case(V, F, noise=0.5, seed=0)                         # doctest: +SKIP
     >>> t = tune("laplacian", case, budget=30)                           # doctest: +SKIP
     >>> row, res = evaluate(case, "laplacian", overrides=t.params)       # doctest: +SKIP

@@ -9,8 +9,8 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .geometry import Topology, face_areas, face_normals, triangle_quality
-from .mesh import MeshError
+from carpal_denoise.mesh.topology import Topology, face_areas, face_normals, triangle_quality
+from carpal_denoise.mesh.validate import MeshError
 
 __all__ = [
     "Metrics",

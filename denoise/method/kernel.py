@@ -1,7 +1,7 @@
 """Kernel similarity on the mesh graph (paper Eqs. 10, 11 and 17).
 
 :class:`KernelGraph` is the precomputation of method ``ours``: it is built once per
-face array (from a :class:`~denoise.geometry.Topology`) and holds
+face array (from a :class:`~carpal_denoise.mesh.topology.Topology`) and holds
 
 * the *active* vertices (those with at least one edge; isolated vertices are left
   where they are and excluded from the system, METHOD.md),
@@ -21,7 +21,7 @@ rounding of sums; the gathers of the kernel and the sparse products then touch m
 nearly in order, which matters on large meshes whose vertex order is poor (a
 subdivided mesh appends new vertices far from their neighbours).  Method ``ours``
 solves on such a graph and keeps the mesh order for its public
-:meth:`~denoise.method.OursSolver.operators`.
+:meth:`~carpal_denoise.method.algorithm.OursSolver.operators`.
 
 Coordinates are passed per call, so a slider change re-runs without rebuilding it.
 """
@@ -35,7 +35,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
-from .geometry import Topology
+from carpal_denoise.mesh.topology import Topology
 
 __all__ = [
     "BANDWIDTH_RULES",
@@ -280,7 +280,7 @@ class KernelGraph:
 
         ``MAD_i = median_j |x_j - median(x)|`` with ``x_j = |u_i - u_j|`` over the
         neighbours of ``i``; an even count takes the mean of the two middle values.
-        With a :class:`~denoise.solve.Workspace` ``work`` every array is one of its
+        With a :class:`~carpal_denoise.method.solve.Workspace` ``work`` every array is one of its
         buffers (the result too: copy it to keep it past the next call); same values.
         """
         out = np.empty(self.n) if work is None else work.get("mad", self.n)

@@ -38,12 +38,12 @@ from functools import cached_property
 import numpy as np
 import scipy.sparse as sp
 
-from .balancing import BALANCERS, BalanceInfo, balance_steps
-from .geometry import Topology
-from .kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
-from .mesh import MeshError, as_mesh
-from .registry import Method, Param, Progress, register
-from .solve import Workspace, add_product, cg_block_steps
+from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.mesh.validate import MeshError, as_mesh
+from carpal_denoise.method.balancing import BALANCERS, BalanceInfo, balance_steps
+from carpal_denoise.method.kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
+from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
+from carpal_denoise.registry import Method, Param, Progress
 
 __all__ = ["OursSolver", "denoise", "OURS", "PARAMS", "PRESETS"]
 
@@ -222,7 +222,7 @@ class OursSolver:
         """Generator over the outer iterations; returns ``(U, info)``.
 
         Parameters are those of :data:`PARAMS` (missing ones take their defaults).
-        Besides one :class:`~denoise.registry.Progress` after every outer iteration
+        Besides one :class:`~carpal_denoise.registry.Progress` after every outer iteration
         (``iteration`` = iterations done), it yields with ``iteration=None`` inside long
         work -- the first construction of the graph, between the kernel and the
         balancing, between balancing products, between CG iterations -- whenever
@@ -545,16 +545,14 @@ def _iterate(V, F, *, topology, **params):
     return (yield from OursSolver(topology=topology).steps(V, **params))
 
 
-OURS = register(
-    Method(
-        name="ours",
-        label="Ours (Salim & Ben Hamza)",
-        summary="Gaussian-kernel graph, Sinkhorn-balanced doubly stochastic Laplacian, "
-        "CG solve of (I + (a+b)L) u = (I + aL) v (Algorithm 1)",
-        iterate=_iterate,
-        params=PARAMS,
-        presets=PRESETS,
-        reference="Salim & Ben Hamza, Fast Feature-Preserving Approach to Carpal Bone "
-        "Surface Denoising",
-    )
+OURS = Method(
+    name="ours",
+    label="Ours (Salim & Ben Hamza)",
+    summary="Gaussian-kernel graph, Sinkhorn-balanced doubly stochastic Laplacian, "
+    "CG solve of (I + (a+b)L) u = (I + aL) v (Algorithm 1)",
+    iterate=_iterate,
+    params=PARAMS,
+    presets=PRESETS,
+    reference="Salim & Ben Hamza, Fast Feature-Preserving Approach to Carpal Bone "
+    "Surface Denoising",
 )

@@ -47,9 +47,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .io import atomic_write
-from .mesh import MeshError
-from .registry import get_method, method_names
+from carpal_denoise.mesh.io import atomic_write
+from carpal_denoise.mesh.validate import MeshError
+from carpal_denoise.registry import get_method, method_names
 
 __all__ = [
     "FORMAT",
@@ -204,7 +204,7 @@ def package_versions() -> dict:
     """
     from importlib import metadata
 
-    from . import __version__
+    from carpal_denoise import __version__
 
     out = {"python": platform.python_version(), "platform": platform.platform()}
     for name in _REPORTED_PACKAGES:
@@ -359,8 +359,8 @@ class Session:
         return int(self.seeds[0]) if self.seeds else 0
 
     def case(self, mesh: int = 0, level: int = 0, seed: int = 0):
-        """The :class:`~denoise.pipeline.Case` of mesh, noise level and seed indices."""
-        from .pipeline import load_case
+        """The :class:`~carpal_denoise.evaluation.pipeline.Case` of mesh, noise level and seed indices."""
+        from carpal_denoise.evaluation.pipeline import load_case
 
         ref = self.meshes[mesh]
         lvl = self.noise_levels[level] if self.noise_levels else None
@@ -412,7 +412,7 @@ class Session:
                 cp, cs = _find(clean, base, f"clean mesh {k + 1}", verify)
             meshes.append(MeshRef(path, sha, cp, cs))
         noise = obj.get("noise") or {}
-        from .noise import NOISE_MODELS
+        from carpal_denoise.evaluation.noise import NOISE_MODELS
 
         model = str(noise.get("model", "normal"))
         if model not in NOISE_MODELS:

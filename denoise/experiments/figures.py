@@ -15,7 +15,7 @@
 Without a clean mesh (a real scan) the comparison shows the input and the methods, and
 the error plots are replaced by the per-vertex displacement from the input, labelled as
 such.  ``matplotlib`` and ``pyvista`` are imported inside the functions that draw, and
-every file is written atomically (:func:`denoise.io.atomic_path`).
+every file is written atomically (:func:`carpal_denoise.mesh.io.atomic_path`).
 
 The viewer's menu calls :func:`make_figures` with the results it already has::
 
@@ -34,9 +34,9 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 
-from .geometry import Topology, face_areas, face_normals, vertex_normals
-from .io import atomic_path
-from .mesh import MeshError
+from carpal_denoise.mesh.io import atomic_path
+from carpal_denoise.mesh.topology import Topology, face_areas, face_normals, vertex_normals
+from carpal_denoise.mesh.validate import MeshError
 
 __all__ = [
     "EIGENVECTORS",
@@ -73,7 +73,7 @@ def normalized_laplacian(V, F, *, topology: Topology | None = None) -> tuple[sp.
     active : numpy.ndarray of int, shape (k,)
         Mesh vertex of each row (vertices without an edge are left out, as in ``ours``).
     """
-    from .method import OURS, OursSolver
+    from carpal_denoise.method.algorithm import OURS, OursSolver
 
     V = np.asarray(V, dtype=np.float64)
     topo = topology if topology is not None else Topology(np.asarray(F, np.int64), len(V))
@@ -400,7 +400,7 @@ def make_figures(
 
     Parameters
     ----------
-    case : denoise.pipeline.Case
+    case : carpal_denoise.evaluation.pipeline.Case
         With a clean mesh: clean, noisy and methods are compared and errors plotted.
         Without (a real scan): the input and the methods, and displacement from the input.
     out_dir : path
@@ -425,9 +425,9 @@ def make_figures(
         Figure name (``'fig1'``, ``'fig3'``, ``'fig6-8'``, ``'fig9-13'``) to the path
         written.
     """
-    from .pipeline import evaluate
-    from .registry import method_names
-    from .session import MethodSpec
+    from carpal_denoise.evaluation.pipeline import evaluate
+    from carpal_denoise.experiments.session import MethodSpec
+    from carpal_denoise.registry import method_names
 
     say = log or (lambda _m: None)
     out = Path(out_dir)
@@ -483,7 +483,7 @@ def make_figures(
     if case.has_truth:
         errs = {"noisy": face_normal_errors(case.clean, case.noisy, case.F)}
         errs.update({k: face_normal_errors(case.clean, U, case.F) for k, U in res.items()})
-        from .metrics import face_normal_error
+        from carpal_denoise.evaluation.metrics import face_normal_error
 
         ef = {"noisy": face_normal_error(case.clean, case.noisy, case.F)}
         ef.update({k: face_normal_error(case.clean, U, case.F) for k, U in res.items()})

@@ -1,0 +1,5 @@
+"""The ``carpal-denoise`` command line (:mod:`.main`)."""
+
+from carpal_denoise.cli.main import main
+
+__all__ = ["main"]

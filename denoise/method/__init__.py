@@ -1,0 +1,10 @@
+"""The paper's method, Algorithm 1 of Salim & Ben Hamza.
+
+:mod:`.kernel` (Eqs. 10-11, 17), :mod:`.balancing` (Eq. 12), :mod:`.solve` (the CG of
+Eq. 16) and :mod:`.algorithm` (the outer loop, the ``ours`` method and its presets).
+``docs/method.md`` maps every equation to its function.
+"""
+
+from carpal_denoise.method.algorithm import OURS, PARAMS, PRESETS, OursSolver, denoise
+
+__all__ = ["OURS", "PARAMS", "PRESETS", "OursSolver", "denoise"]

@@ -25,6 +25,7 @@ class UsageError(MeshError):
 
 
 COMMANDS_GROUP = "carpal_denoise.commands"
+_CORE_COMMANDS = ("run", "bench", "figures", "methods", "info")
 
 
 @dataclass(frozen=True)
@@ -52,7 +53,13 @@ def _plugin_commands() -> dict[str, Command]:
             print(f"warning: command plug-in {ep.name!r} failed to load "
                   f"({type(exc).__name__}: {exc})".splitlines()[0], file=sys.stderr)
             continue
-        if isinstance(command, Command):
+        if not isinstance(command, Command):
+            print(f"warning: command plug-in {ep.name!r} names a {type(command).__name__}, "
+                  "not a carpal_denoise.cli.main.Command", file=sys.stderr)
+        elif command.name in _CORE_COMMANDS:
+            print(f"warning: command plug-in {ep.name!r} may not replace the core's "
+                  f"{command.name!r}", file=sys.stderr)
+        else:
             found[command.name] = command
     return found
 

@@ -3,9 +3,13 @@
 Read: STL (ascii and binary), PLY (ascii, binary little and big endian), OBJ, OFF,
 VTK (legacy) and VTP.  Write: PLY, OBJ, OFF, STL, VTP.
 
-PLY, STL, OBJ and OFF are parsed here with numpy, so a truncated or lying file gives a
-:class:`~carpal_denoise.mesh.validate.MeshError` instead of a crash.  VTK and VTP go through pyvista,
-imported only when such a file is read or written, after a header check.
+PLY is read by plyfile after a header check here (declared counts against free memory
+and file size, before anything is allocated).  STL, OBJ and OFF are parsed here with
+numpy: the libraries measured for them (meshio, trimesh) accept truncated OBJ/OFF files,
+reorder or re-triangulate polygons without a warning, or exit the process (see
+docs/io.md).  VTK and VTP go through pyvista, imported only when such a file is read or
+written, after a header check.  Whatever goes wrong becomes a one-line
+:class:`~carpal_denoise.mesh.validate.MeshError` instead of a crash.
 
 Vertex count and order are kept as in the file.  STL stores every triangle's corners
 separately; identical coordinates are merged in order of first appearance (the only
@@ -50,6 +54,8 @@ WRITE_FORMATS = (".ply", ".obj", ".off", ".stl", ".vtp")
 
 # A file may not declare more elements than this fraction of free memory can hold.
 _MEMORY_SHARE = 0.5
+# Bytes read to find a PLY header (a longer one makes the whole file read).
+_PLY_HEAD = 1 << 16
 
 
 def _asset(name: str) -> Path:
@@ -100,7 +106,11 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
     if p.is_dir():
         raise MeshError(f"{p}: is a folder, not a mesh file")
     try:
-        data = p.read_bytes()
+        with open(p, "rb") as fh:
+            # plyfile maps a PLY body itself: only the header is read here
+            data = fh.read(_PLY_HEAD) if ext == ".ply" else fh.read()
+            if ext == ".ply" and b"end_header" not in data:
+                data += fh.read()
     except PermissionError:
         raise MeshError(f"{p}: permission denied") from None
     except OSError as exc:
@@ -165,164 +175,82 @@ def _triangulate(polys: list[list[int]] | np.ndarray, path: Path) -> np.ndarray:
 
 
 # PLY ---------------------------------------------------------------------
-_PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+# plyfile reads every PLY variant; the header is checked here first, because plyfile
+# allocates each element's declared row count before it reads a byte of it.
+_PLY_SIZES = {
+    "char": 1, "int8": 1, "uchar": 1, "uint8": 1, "short": 2, "int16": 2, "ushort": 2, "uint16": 2,
+    "int": 4, "int32": 4, "uint": 4, "uint32": 4, "float": 4, "float32": 4, "double": 8, "float64": 8,
 }
+_PLY_INDEX_LISTS = ("vertex_indices", "vertex_index")
 
 
-def _read_ply(data: bytes, path: Path):
+def _ply_header(data: bytes, path: Path) -> dict[str, list[str]]:
+    """Check a PLY header's element counts against memory and file size.
+
+    Returns each element's list-property names, by element name.
+    """
     end = re.search(rb"end_header[ \t]*\r?\n", data)
     if not data.startswith(b"ply") or end is None:
         raise MeshError("not a PLY file (no 'ply' magic or no end_header)")
-    header = data[: end.start()].decode("ascii", errors="replace").splitlines()
-    body = data[end.end():]
-    fmt = None
-    elements: list[dict] = []
-    for line in header[1:]:
+    binary = False
+    elements: list[tuple[str, int, list]] = []  # name, count, property lines
+    for line in data[: end.start()].decode("ascii", errors="replace").splitlines()[1:]:
         words = line.split()
-        if not words or words[0] in ("comment", "obj_info"):
-            continue
-        if words[0] == "format":
-            fmt = words[1] if len(words) > 1 else None
-        elif words[0] == "element":
+        if words[:1] == ["format"]:
+            binary = words[1:2] != ["ascii"]
+        elif words[:1] == ["element"]:
             if len(words) != 3 or not re.fullmatch(r"\d+", words[2]):
                 raise MeshError(f"bad element line {line.strip()!r}")
-            elements.append({"name": words[1], "count": int(words[2]), "props": []})
-        elif words[0] == "property":
-            if not elements:
-                raise MeshError("property before any element")
-            if len(words) == 5 and words[1] == "list":
-                if words[2] not in _PLY_TYPES or words[3] not in _PLY_TYPES:
-                    raise MeshError(f"unknown PLY type in {line.strip()!r}")
-                elements[-1]["props"].append((words[4], "list", words[2], words[3]))
-            elif len(words) == 3 and words[1] in _PLY_TYPES:
-                elements[-1]["props"].append((words[2], words[1], None, None))
-            else:
-                raise MeshError(f"bad property line {line.strip()!r}")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise MeshError(f"unknown PLY format {fmt!r}")
-    names = [e["name"] for e in elements]
-    if "vertex" not in names:
-        raise MeshError("no vertex element")
-    for e in elements:
-        _check_count(e["count"], 24 if e["name"] == "vertex" else 24, e["name"] + " elements")
-    vertex = elements[names.index("vertex")]
-    prop_names = [p[0] for p in vertex["props"]]
-    for axis in "xyz":
-        if axis not in prop_names:
-            raise MeshError(f"vertex element has no property {axis!r}")
-    if fmt == "ascii":
-        return _read_ply_ascii(body, elements, path)
-    return _read_ply_binary(body, elements, "<" if fmt == "binary_little_endian" else ">", path)
-
-
-def _face_list_prop(element: dict) -> int:
-    for k, p in enumerate(element["props"]):
-        if p[1] == "list" and p[0] in ("vertex_indices", "vertex_index"):
-            return k
-    raise MeshError("face element has no vertex_indices list")
-
-
-def _read_ply_ascii(body: bytes, elements: list[dict], path: Path):
-    lines = body.decode("ascii", errors="strict").splitlines()
-    lines = [ln for ln in lines if ln.strip()]
-    pos = 0
-    V = None
-    polys: list[list[int]] | np.ndarray = np.zeros((0, 3), np.int64)
-    for e in elements:
-        rows = lines[pos: pos + e["count"]]
-        if len(rows) < e["count"]:
+            elements.append((words[1], int(words[2]), []))
+        elif words[:1] == ["property"] and elements:
+            elements[-1][2].append(words[1:])
+    remain = path.stat().st_size - end.end()
+    for name, count, props in elements:
+        _check_count(count, 24, name + " elements")
+        # a binary row holds at least its scalars and list lengths; an ascii one two
+        # characters (a digit and a separator) per property
+        sizes = [_PLY_SIZES.get(p[1] if p[:1] == ["list"] else p[0], 1) for p in props if p]
+        row = sum(sizes) if binary else 2 * len(props)
+        if count * row > remain:
             raise MeshError(
-                f"truncated: {e['name']} element declares {e['count']} rows, file has {len(rows)}"
+                f"truncated: {name} element declares {count} rows (at least {count * row} bytes), "
+                f"{remain} bytes remain"
             )
-        pos += e["count"]
-        if e["name"] == "vertex":
-            if any(p[1] == "list" for p in e["props"]):
-                raise MeshError("vertex element with list properties is not supported")
-            try:
-                arr = np.loadtxt(rows, dtype=np.float64, ndmin=2) if rows else np.zeros((0, 3))
-            except ValueError as exc:
-                raise MeshError(f"bad vertex row ({exc})") from None
-            if arr.shape[0] and arr.shape[1] != len(e["props"]):
-                raise MeshError(
-                    f"vertex rows have {arr.shape[1]} values, header declares {len(e['props'])}"
-                )
-            names = [p[0] for p in e["props"]]
-            V = arr[:, [names.index("x"), names.index("y"), names.index("z")]] if len(arr) else (
-                np.zeros((0, 3)))
-        elif e["name"] == "face":
-            k = _face_list_prop(e)
-            if any(p[1] == "list" for p in e["props"][:k]):
-                raise MeshError("face element with a list before vertex_indices is not supported")
-            parsed = []
-            for j, r in enumerate(rows):
-                vals = r.split()
-                start = k  # each scalar property before the list is one value
-                if len(vals) <= start:
-                    raise MeshError(f"face {j}: empty row")
-                count = int(vals[start])
-                idx = vals[start + 1: start + 1 + count]
-                if len(idx) != count:
-                    raise MeshError(f"face {j} declares {count} indices, row has {len(idx)}")
-                parsed.append([int(x) for x in idx])
-            polys = parsed
-    if V is None:
-        raise MeshError("no vertex data")
-    return V, _triangulate(polys, path) if isinstance(polys, list) else polys
+        remain -= count * row
+    return {name: [p[-1] for p in props if p[:1] == ["list"]] for name, _, props in elements}
 
 
-def _read_ply_binary(body: bytes, elements: list[dict], order: str, path: Path):
-    pos = 0
-    V = None
-    F = np.zeros((0, 3), np.int64)
-    for e in elements:
-        props = e["props"]
-        if not any(p[1] == "list" for p in props):
-            dtype = np.dtype([(p[0], order + _PLY_TYPES[p[1]]) for p in props])
-            need = dtype.itemsize * e["count"]
-            if pos + need > len(body):
-                raise MeshError(
-                    f"truncated: {e['name']} element needs {need} bytes, "
-                    f"{max(len(body) - pos, 0)} remain"
-                )
-            arr = np.frombuffer(body, dtype=dtype, count=e["count"], offset=pos)
-            pos += need
-            if e["name"] == "vertex":
-                V = np.stack([arr["x"], arr["y"], arr["z"]], axis=1).astype(np.float64)
-            continue
-        if e["name"] != "face":
-            raise MeshError(f"list properties in element {e['name']!r} are not supported")
-        k = _face_list_prop(e)
-        if len(props) != 1 or k != 0:
-            raise MeshError("binary face elements with extra properties are not supported")
-        _, _, ctype, itype = props[0]
-        cdt, idt = np.dtype(order + _PLY_TYPES[ctype]), np.dtype(order + _PLY_TYPES[itype])
-        m = e["count"]
-        # Fast path: every face a triangle, so the records have a fixed size.
-        tri = np.dtype([("n", cdt), ("i", idt, (3,))])
-        if pos + tri.itemsize * m <= len(body):
-            arr = np.frombuffer(body, dtype=tri, count=m, offset=pos)
-            if m == 0 or np.all(arr["n"] == 3):
-                F = arr["i"].astype(np.int64)
-                pos += tri.itemsize * m
-                continue
-        polys = []
-        for j in range(m):
-            if pos + cdt.itemsize > len(body):
-                raise MeshError(f"truncated: face {j} of {m} is missing")
-            count = int(np.frombuffer(body, cdt, 1, pos)[0])
-            pos += cdt.itemsize
-            if count < 0 or pos + count * idt.itemsize > len(body):
-                raise MeshError(f"truncated or bad face {j} of {m} (declares {count} indices)")
-            polys.append(np.frombuffer(body, idt, count, pos).astype(np.int64).tolist())
-            pos += count * idt.itemsize
-        F = _triangulate(polys, path)
-    if V is None:
-        raise MeshError("no vertex data")
-    return V, F
+def _read_ply(data: bytes, path: Path):
+    import plyfile
+
+    lists = _ply_header(data, path)
+    index = next((n for n in lists.get("face", []) if n in _PLY_INDEX_LISTS), None)
+    try:
+        try:
+            # triangles have a fixed record size: plyfile maps them without a loop
+            ply = plyfile.PlyData.read(str(path), known_list_len={"face": {index: 3}} if index else {})
+        except plyfile.PlyElementParseError as exc:
+            if exc.message != "unexpected list length":
+                raise
+            ply = plyfile.PlyData.read(str(path))  # some faces are polygons
+    except plyfile.PlyParseError as exc:
+        text = " ".join(str(exc).split())
+        raise MeshError(f"truncated: {text}" if "end-of-file" in text else f"bad PLY file ({text})") from None
+    if "vertex" not in ply:
+        raise MeshError("no vertex element")
+    vertex = ply["vertex"].data
+    for axis in "xyz":
+        if axis not in (vertex.dtype.names or ()):
+            raise MeshError(f"vertex element has no property {axis!r}")
+    V = np.column_stack([vertex["x"], vertex["y"], vertex["z"]]).astype(np.float64)
+    if "face" not in ply:
+        return V, np.zeros((0, 3), np.int64)
+    if index is None:
+        raise MeshError("face element has no vertex_indices list")
+    faces = ply["face"].data[index]
+    if faces.dtype != object:
+        return V, faces.astype(np.int64).reshape(-1, 3)
+    return V, _triangulate(list(faces), path)
 
 
 # STL ---------------------------------------------------------------------

@@ -84,6 +84,30 @@ def test_quads_are_split_with_a_warning(tmp_path):
         assert read_mesh(tmp_path / "q.off")[1].shape == (2, 3)
 
 
+def test_ply_polygons_are_split_in_face_order(tmp_path):
+    """A binary PLY mixing a quad and triangles: the variable-length path, faces kept in order."""
+    head = (b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty double x\n"
+            b"property double y\nproperty double z\nelement face 3\n"
+            b"property list uchar int vertex_indices\nend_header\n")
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1]], "<f8")
+    faces = b"".join(np.array([len(f)], "u1").tobytes() + np.array(f, "<i4").tobytes()
+                     for f in ([0, 1, 4], [0, 1, 2, 3], [2, 3, 4]))
+    (tmp_path / "p.ply").write_bytes(head + V.tobytes() + faces)
+    with pytest.warns(MeshWarning, match="1 polygons"):
+        V2, F2 = read_mesh(tmp_path / "p.ply")
+    np.testing.assert_array_equal(V2, V)
+    assert F2.tolist() == [[0, 1, 4], [0, 1, 2], [0, 2, 3], [2, 3, 4]]
+
+
+def test_ply_count_beyond_the_file_is_refused_before_allocation(tmp_path):
+    """100 million declared vertices in a 200-byte file: refused from the header alone."""
+    (tmp_path / "lie.ply").write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 100000000\nproperty float x\n"
+        b"property float y\nproperty float z\nend_header\n" + bytes(36))
+    with pytest.raises(MeshError, match=r"truncated: vertex element declares 100000000 rows"):
+        read_mesh(tmp_path / "lie.ply")
+
+
 def test_obj_with_texture_and_negative_indices(tmp_path):
     (tmp_path / "t.obj").write_text(
         "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf -3 -2 -1\n")
@@ -108,6 +132,12 @@ BAD = {
     "noverts.obj": b"f 1 2 3\n",
     "absurd.ply": b"ply\nformat ascii 1.0\nelement vertex 99999999999999\nproperty float x\n"
                   b"property float y\nproperty float z\nend_header\n0 0 0\n",
+    "absurd_faces.ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+                        b"property float y\nproperty float z\nelement face 99999999999999\n"
+                        b"property list uchar int vertex_indices\nend_header\n" + bytes(36),
+    "no_xyz.ply": b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                  b"element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                  b"0 0\n1 0\n0 1\n3 0 1 2\n",
     "asciiply_short.ply": b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty "
                           b"float y\nproperty float z\nelement face 1\nproperty list uchar int "
                           b"vertex_indices\nend_header\n0 0 0\n1 0 0\n",

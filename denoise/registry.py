@@ -197,6 +197,13 @@ class Result:
 
 IterateFn = Callable[..., Generator[Progress, None, tuple[np.ndarray, dict]]]
 
+# A regular octahedron: the smallest closed mesh every method accepts (default warm-up).
+_OCTA_V = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+_OCTA_F = np.array([[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4],
+                    [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]], np.int64)
+# Methods warmed up in this process, by id (a strong reference keeps the id unique).
+_WARMED: dict[int, Method] = {}
+
 
 @dataclass(frozen=True)
 class Method:
@@ -205,6 +212,10 @@ class Method:
     ``iterate(V, F, *, topology, **params)`` is a generator function (see the module
     docstring).  ``presets`` maps a preset name to the parameter values it sets; the
     ``default`` preset must exist (it may be empty: the parameters' own defaults).
+
+    ``warmup`` is called once per process, before the first run's clock starts, to pay
+    one-time costs (imports, first-call set-up) outside ``seconds``; without one, the
+    method runs once, untimed, on an octahedron (see :meth:`warm_up`).
     """
 
     name: str
@@ -214,6 +225,7 @@ class Method:
     params: tuple[Param, ...] = ()
     presets: Mapping[str, Mapping[str, Any]] = field(default_factory=lambda: {"default": {}})
     reference: str = ""
+    warmup: Callable[[], Any] | None = None
 
     def __post_init__(self):
         if "default" not in self.presets:
@@ -245,6 +257,26 @@ class Method:
             values[key] = self.param(key).validate(value)
         return values
 
+    def warm_up(self) -> None:
+        """Pay this method's one-time costs, once per process, outside any timing.
+
+        Calls ``warmup`` if the method has one, otherwise runs the method on an
+        octahedron with its default preset.  A warm-up that fails is ignored (the real
+        run reports the error); its warnings are not shown.
+        """
+        if id(self) in _WARMED:
+            return
+        _WARMED[id(self)] = self  # first, so the octahedron run below does not recurse
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                if self.warmup is not None:
+                    self.warmup()
+                else:
+                    self.run(_OCTA_V, _OCTA_F)
+        except Exception:  # a warm-up failure is not a result
+            pass
+
     def steps(
         self,
         V,
@@ -257,10 +289,12 @@ class Method:
         """Generator over the method's progress; returns the :class:`Result`.
 
         ``seconds`` in the result counts the method's own work (including building the
-        topology when none was given), not the time the consumer spent between steps.
+        topology when none was given), not the time the consumer spent between steps,
+        nor the one-time :meth:`warm_up`, done before the clock starts.
         """
         V, F = as_mesh(V, F)
         params = self.resolve(preset, overrides)
+        self.warm_up()
         spent = 0.0
         t0 = time.perf_counter()
         if topology is None:

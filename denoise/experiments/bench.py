@@ -222,7 +222,7 @@ def _warm_up(name: str) -> None:
         return
     _WARM.add(name)
     try:
-        get_method(name).run(_OCTA_V, _OCTA_F)
+        get_method(name).warm_up()
     except Exception:  # a warm-up failure is not a result; the real run reports it
         pass
 

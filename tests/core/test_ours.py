@@ -331,10 +331,16 @@ def test_all_zero_weights_without_self_loops():
 
 
 def test_cube_is_denoised_by_default():
+    """The default preset brings the noisy cube's normals closer to the clean ones."""
+    from carpal_denoise.evaluation.metrics import compute_metrics
+
     V, F = cube(8)
     N = add_noise(V, F, 0.3, seed=2)
     U, _ = denoise(N, F, preset="default")
     assert np.isfinite(U).all()
+    before, after = compute_metrics(V, N, F), compute_metrics(V, U, F)
+    assert after.Eo_deg < 0.8 * before.Eo_deg  # measured 29.1 -> 20.2 degrees
+    assert after.Ef < before.Ef
 
 
 # --------------------------------------------------------------- registry, API

@@ -62,6 +62,7 @@ def test_noise_and_metrics_are_finite(mesh, model, level, seed):
 @pytest.mark.parametrize("method", [m.name for m in all_methods()])
 def test_every_method_survives_random_meshes(method):
     m = next(x for x in all_methods() if x.name == method)
+    ran, refused = [], []
 
     @settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow])
     @given(mesh=small_meshes(max_vertices=16, max_faces=24), seed=st.integers(0, 1000))
@@ -70,12 +71,16 @@ def test_every_method_survives_random_meshes(method):
         V = add_noise(V, F, 0.3, seed=seed)
         try:
             result = m.run(V, F)
-        except MeshError:
-            return  # a documented input error
+        except MeshError as exc:
+            refused.append(str(exc))  # a documented input error (e.g. CG not converging)
+            return
         assert result.U.shape == V.shape
         assert np.isfinite(result.U).all()
+        ran.append(len(V))
 
     check()
+    # valid meshes: a refusal is the exception (none seen in 150 runs), so most examples ran
+    assert len(ran) > len(refused), f"{method}: {len(ran)} ran, {len(refused)} refused: {refused[:2]}"
 
 
 def _mutations(data: bytes, rng: np.random.Generator, count: int):

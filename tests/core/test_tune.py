@@ -104,11 +104,31 @@ def test_slow_settings_are_abandoned(fake, case):
     assert res.params["slow"] is False
 
 
-def test_generator_can_be_cancelled(fake, case):
-    gen = tune_steps("radial", case, budget=50)
+def test_generator_can_be_cancelled(monkeypatch, case):
+    """Closing the search closes the running method at its current step; nothing runs after."""
+    events = []
+
+    def counting(V, F, *, topology, t, mode, slow, inner_tol):
+        try:
+            for k in range(20):
+                events.append("step")
+                yield Progress((k + 1) / 20, "step")
+        except GeneratorExit:
+            events.append("closed")
+            raise
+        return V.copy(), {"iterations": 1}
+
+    counter = Method(name="counting", label="counting", summary="test method", iterate=counting,
+                     params=FAKE.params, warmup=lambda: None)
+    monkeypatch.setattr(tune_mod, "get_method", lambda n: counter)
+    gen = tune_steps("counting", case, budget=50)
     steps = [next(gen) for _ in range(5)]
+    assert all(0 <= p.fraction <= 1 for p in steps) and events == ["step"] * 5
     gen.close()
-    assert all(0 <= p.fraction <= 1 for p in steps)
+    assert events == ["step"] * 5 + ["closed"]  # closed at its 5th step, not run on
+    with pytest.raises(StopIteration):
+        next(gen)
+    assert events == ["step"] * 5 + ["closed"]
 
 
 def test_real_method_tuned_beats_default_on_other_seeds():

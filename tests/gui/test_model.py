@@ -12,11 +12,34 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_state_and_workers_jobs_do_not_import_qt():
-    code = ("import sys, app.state; "
-            "bad = [m for m in sys.modules if m.startswith(('PySide6', 'vtk', 'pyvista'))]; "
-            "assert not bad, bad")
-    subprocess.run([sys.executable, "-c", code], cwd=ROOT, check=True)
+def test_state_imports_no_qt_and_worker_jobs_run_without_a_qt_application():
+    """``app.state`` loads no Qt, VTK or pyvista; ``app.workers`` does (it defines the
+    runner), but its jobs are plain generators: they run to a result in a process that
+    never creates a Qt application, and create none."""
+    code = """
+import sys
+from carpal_denoise.app import state
+bad = [m for m in sys.modules if m.startswith(('PySide6', 'vtk', 'pyvista'))]
+assert not bad, bad[:5]
+from carpal_denoise.app import workers
+from PySide6.QtCore import QCoreApplication
+mesh = workers.load_job(None)
+case = workers.noise_job(mesh, state.NoiseSettings(level=0.5, seed=1))
+gen = workers.slot_job('laplacian:default', 'laplacian', 'default', {}, case)
+steps = []
+while True:
+    try:
+        steps.append(next(gen))
+    except StopIteration as stop:
+        done = stop.value
+        break
+assert QCoreApplication.instance() is None
+assert isinstance(steps[-1], state.SlotResult) and steps[-1].row is None
+assert done.row is not None and done.row['method'] == 'laplacian' and done.row['Ef'] > 0
+print('ok', len(steps))
+"""
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0 and out.stdout.startswith("ok"), out.stdout + out.stderr
 
 
 def test_default_slots_follow_the_registry():

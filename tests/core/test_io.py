@@ -207,12 +207,15 @@ def test_write_to_readonly_folder_is_a_clear_error(tmp_path, mesh):
     ro.mkdir()
     ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
     try:
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as a user who can write anywhere")
+        # root writes anywhere it may chmod; /proc takes no new file from anyone
+        folder = ro if not os.access(ro, os.W_OK) else Path("/proc")
+        if not folder.is_dir():
+            pytest.skip("no folder this user cannot write in")
         with pytest.raises(MeshError, match="cannot write"):
-            write_mesh(ro / "x.ply", *mesh)
+            write_mesh(folder / "x.ply", *mesh)
     finally:
         ro.chmod(0o755)
+    assert not (folder / "x.ply").exists()
     with pytest.raises(MeshError, match="does not exist"):
         write_mesh(tmp_path / "nope" / "x.ply", *mesh)
 

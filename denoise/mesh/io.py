@@ -478,6 +478,8 @@ def write_mesh(path, V, F, *, protect: Iterable = ()) -> Path:
         return _write_vtp(dest, V, F, protect)
     with atomic_write(dest, protect=protect) as fh:
         if ext == ".ply":
+            # written with numpy: plyfile writes list properties row by row (8.8 s against
+            # 0.38 s here for 1.2 million faces, benchmarks/bench_io.py's mesh)
             header = (
                 "ply\nformat binary_little_endian 1.0\ncomment written by carpal-denoise\n"
                 f"element vertex {len(V)}\nproperty double x\nproperty double y\n"

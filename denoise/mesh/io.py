@@ -101,10 +101,13 @@ def read_mesh(path) -> tuple[np.ndarray, np.ndarray]:
             f"{p}: unknown mesh format {ext or '(no extension)'!r}; "
             f"readable: {', '.join(READ_FORMATS)}"
         )
-    if not p.exists():
-        raise MeshError(f"{p}: no such file")
-    if p.is_dir():
-        raise MeshError(f"{p}: is a folder, not a mesh file")
+    try:
+        if not p.exists():
+            raise MeshError(f"{p}: no such file")
+        if p.is_dir():
+            raise MeshError(f"{p}: is a folder, not a mesh file")
+    except PermissionError:  # a folder on the way that may not be entered
+        raise MeshError(f"{p}: permission denied") from None
     try:
         with open(p, "rb") as fh:
             # plyfile maps a PLY body itself: only the header is read here

@@ -1,7 +1,9 @@
 import os
+import shutil
 import stat
 import subprocess
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -179,13 +181,48 @@ def test_path_errors(tmp_path):
         read_mesh(tmp_path / "mesh.xyz")
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can read any file")
-def test_unreadable_file(tmp_path):
-    p = tmp_path / "locked.ply"
-    p.write_bytes(b"ply\n")
-    p.chmod(0)
-    with pytest.raises(MeshError, match="permission"):
-        read_mesh(p)
+def _read_in_child(path: Path, *, nobody: bool) -> str:
+    """``read_mesh(path)`` in a forked child (as user nobody when asked): what it raised."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: no new imports, only the read
+        os.close(r)
+        try:
+            if nobody:
+                os.setgid(65534)
+                os.setuid(65534)
+            read_mesh(path)
+            msg = "no error"
+        except BaseException as exc:
+            msg = f"{type(exc).__name__}: {exc}"
+        os.write(w, msg.encode())
+        os._exit(0)
+    os.close(w)
+    with os.fdopen(r, "rb") as fh:
+        out = fh.read().decode()
+    os.waitpid(pid, 0)
+    return out
+
+
+def test_unreadable_file_and_folder(tmp_path):
+    """Permission denied, for a file and for a folder on the way; as root, read as nobody."""
+    root = os.geteuid() == 0
+    top = Path(tempfile.mkdtemp()) if root else tmp_path  # pytest's tmp folders are 0700
+    try:
+        top.chmod(0o755)
+        (top / "locked.ply").write_bytes(b"ply\n")
+        (top / "locked.ply").chmod(0)
+        (top / "closed").mkdir(mode=0o700)
+        (top / "closed" / "m.ply").write_bytes(b"ply\n")
+        if not root:
+            (top / "closed").chmod(0)
+        for path in (top / "locked.ply", top / "closed" / "m.ply"):
+            msg = _read_in_child(path, nobody=root)
+            assert msg == f"MeshError: {path}: permission denied", msg
+    finally:
+        (top / "closed").chmod(0o700)
+        if root:
+            shutil.rmtree(top)
 
 
 def test_write_never_overwrites_input_and_is_atomic(tmp_path, mesh):

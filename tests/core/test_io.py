@@ -1,5 +1,7 @@
 import os
+import select
 import shutil
+import signal
 import stat
 import subprocess
 import sys
@@ -198,8 +200,11 @@ def _read_in_child(path: Path, *, nobody: bool) -> str:
         os.write(w, msg.encode())
         os._exit(0)
     os.close(w)
+    ready, _, _ = select.select([r], [], [], 60)
+    if not ready:  # never seen; a stuck child must not hang the suite
+        os.kill(pid, signal.SIGKILL)
     with os.fdopen(r, "rb") as fh:
-        out = fh.read().decode()
+        out = fh.read().decode() if ready else "child timed out"
     os.waitpid(pid, 0)
     return out
 

@@ -1,7 +1,11 @@
 import os
+import select
+import shutil
+import signal
 import stat
 import subprocess
 import sys
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -84,6 +88,30 @@ def test_quads_are_split_with_a_warning(tmp_path):
         assert read_mesh(tmp_path / "q.off")[1].shape == (2, 3)
 
 
+def test_ply_polygons_are_split_in_face_order(tmp_path):
+    """A binary PLY mixing a quad and triangles: the variable-length path, faces kept in order."""
+    head = (b"ply\nformat binary_little_endian 1.0\nelement vertex 5\nproperty double x\n"
+            b"property double y\nproperty double z\nelement face 3\n"
+            b"property list uchar int vertex_indices\nend_header\n")
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0.5, 0.5, 1]], "<f8")
+    faces = b"".join(np.array([len(f)], "u1").tobytes() + np.array(f, "<i4").tobytes()
+                     for f in ([0, 1, 4], [0, 1, 2, 3], [2, 3, 4]))
+    (tmp_path / "p.ply").write_bytes(head + V.tobytes() + faces)
+    with pytest.warns(MeshWarning, match="1 polygons"):
+        V2, F2 = read_mesh(tmp_path / "p.ply")
+    np.testing.assert_array_equal(V2, V)
+    assert F2.tolist() == [[0, 1, 4], [0, 1, 2], [0, 2, 3], [2, 3, 4]]
+
+
+def test_ply_count_beyond_the_file_is_refused_before_allocation(tmp_path):
+    """100 million declared vertices in a 200-byte file: refused from the header alone."""
+    (tmp_path / "lie.ply").write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 100000000\nproperty float x\n"
+        b"property float y\nproperty float z\nend_header\n" + bytes(36))
+    with pytest.raises(MeshError, match=r"truncated: vertex element declares 100000000 rows"):
+        read_mesh(tmp_path / "lie.ply")
+
+
 def test_obj_with_texture_and_negative_indices(tmp_path):
     (tmp_path / "t.obj").write_text(
         "v 0 0 0\nv 1 0 0\nv 0 1 0\nvt 0 0\nvn 0 0 1\nf 1/1/1 2/1/1 3/1/1\nf -3 -2 -1\n")
@@ -108,6 +136,12 @@ BAD = {
     "noverts.obj": b"f 1 2 3\n",
     "absurd.ply": b"ply\nformat ascii 1.0\nelement vertex 99999999999999\nproperty float x\n"
                   b"property float y\nproperty float z\nend_header\n0 0 0\n",
+    "absurd_faces.ply": b"ply\nformat binary_little_endian 1.0\nelement vertex 3\nproperty float x\n"
+                        b"property float y\nproperty float z\nelement face 99999999999999\n"
+                        b"property list uchar int vertex_indices\nend_header\n" + bytes(36),
+    "no_xyz.ply": b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty float y\n"
+                  b"element face 1\nproperty list uchar int vertex_indices\nend_header\n"
+                  b"0 0\n1 0\n0 1\n3 0 1 2\n",
     "asciiply_short.ply": b"ply\nformat ascii 1.0\nelement vertex 3\nproperty float x\nproperty "
                           b"float y\nproperty float z\nelement face 1\nproperty list uchar int "
                           b"vertex_indices\nend_header\n0 0 0\n1 0 0\n",
@@ -149,13 +183,51 @@ def test_path_errors(tmp_path):
         read_mesh(tmp_path / "mesh.xyz")
 
 
-@pytest.mark.skipif(os.geteuid() == 0, reason="root can read any file")
-def test_unreadable_file(tmp_path):
-    p = tmp_path / "locked.ply"
-    p.write_bytes(b"ply\n")
-    p.chmod(0)
-    with pytest.raises(MeshError, match="permission"):
-        read_mesh(p)
+def _read_in_child(path: Path, *, nobody: bool) -> str:
+    """``read_mesh(path)`` in a forked child (as user nobody when asked): what it raised."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child: no new imports, only the read
+        os.close(r)
+        try:
+            if nobody:
+                os.setgid(65534)
+                os.setuid(65534)
+            read_mesh(path)
+            msg = "no error"
+        except BaseException as exc:
+            msg = f"{type(exc).__name__}: {exc}"
+        os.write(w, msg.encode())
+        os._exit(0)
+    os.close(w)
+    ready, _, _ = select.select([r], [], [], 60)
+    if not ready:  # never seen; a stuck child must not hang the suite
+        os.kill(pid, signal.SIGKILL)
+    with os.fdopen(r, "rb") as fh:
+        out = fh.read().decode() if ready else "child timed out"
+    os.waitpid(pid, 0)
+    return out
+
+
+def test_unreadable_file_and_folder(tmp_path):
+    """Permission denied, for a file and for a folder on the way; as root, read as nobody."""
+    root = os.geteuid() == 0
+    top = Path(tempfile.mkdtemp()) if root else tmp_path  # pytest's tmp folders are 0700
+    try:
+        top.chmod(0o755)
+        (top / "locked.ply").write_bytes(b"ply\n")
+        (top / "locked.ply").chmod(0)
+        (top / "closed").mkdir(mode=0o700)
+        (top / "closed" / "m.ply").write_bytes(b"ply\n")
+        if not root:
+            (top / "closed").chmod(0)
+        for path in (top / "locked.ply", top / "closed" / "m.ply"):
+            msg = _read_in_child(path, nobody=root)
+            assert msg == f"MeshError: {path}: permission denied", msg
+    finally:
+        (top / "closed").chmod(0o700)
+        if root:
+            shutil.rmtree(top)
 
 
 def test_write_never_overwrites_input_and_is_atomic(tmp_path, mesh):
@@ -177,12 +249,15 @@ def test_write_to_readonly_folder_is_a_clear_error(tmp_path, mesh):
     ro.mkdir()
     ro.chmod(stat.S_IRUSR | stat.S_IXUSR)
     try:
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as a user who can write anywhere")
+        # root writes anywhere it may chmod; /proc takes no new file from anyone
+        folder = ro if not os.access(ro, os.W_OK) else Path("/proc")
+        if not folder.is_dir():
+            pytest.skip("no folder this user cannot write in")
         with pytest.raises(MeshError, match="cannot write"):
-            write_mesh(ro / "x.ply", *mesh)
+            write_mesh(folder / "x.ply", *mesh)
     finally:
         ro.chmod(0o755)
+    assert not (folder / "x.ply").exists()
     with pytest.raises(MeshError, match="does not exist"):
         write_mesh(tmp_path / "nope" / "x.ply", *mesh)
 

@@ -289,10 +289,17 @@ def _cmd_figures(args) -> int:
         raise UsageError(f"{out}: exists and is not a folder")
     if not out.parent.is_dir():
         raise UsageError(f"{out}: folder {out.parent} does not exist")
-    case = load_case(args.mesh, noise=args.noise, noise_model=args.noise_model, seed=args.seed)
-    out.mkdir(exist_ok=True)
-    log = None if args.quiet else (lambda m: print(f"note: {m}", file=sys.stderr))
-    paths = make_figures(case, out, methods=specs, inset=inset, which=which, log=log)
+    from carpal_denoise.cli.progress import Bar, write_line
+
+    log = None if args.quiet else (lambda m: write_line(f"note: {m}"))
+    with Bar("figures", enabled=False if args.quiet else None) as bar:
+        bar.step(f"reading {Path(args.mesh).name}"
+                 + (f", adding noise {args.noise:g}" if args.noise is not None else ""))
+        case = load_case(args.mesh, noise=args.noise, noise_model=args.noise_model, seed=args.seed)
+        out.mkdir(exist_ok=True)
+        bar.step("starting", 0.0)
+        paths = make_figures(case, out, methods=specs, inset=inset, which=which, log=log,
+                             progress=bar.update)
     if not args.quiet:
         for name, path in paths.items():
             print(f"{name}: {path}")
@@ -353,7 +360,7 @@ def _run_inputs(args):
 
 
 def _cmd_run(args) -> int:
-    from carpal_denoise.evaluation.pipeline import evaluate, load_case, write_csv
+    from carpal_denoise.evaluation.pipeline import load_case, write_csv
 
     session, input_path, clean_path, noise, noise_model, seed, spec = _run_inputs(args)
     inputs = [input_path, clean_path]
@@ -362,31 +369,28 @@ def _cmd_run(args) -> int:
             _check_writable_target(path, inputs)
     if args.save_session is not None:
         _check_writable_target(args.save_session, inputs, (".json",))
-    case = load_case(input_path, noise=noise, noise_model=noise_model, seed=seed,
-                     clean_path=clean_path)
-    bar = None
-    if not args.quiet and sys.stderr.isatty():
-        from tqdm import tqdm
+    from carpal_denoise.cli.progress import Bar
+    from carpal_denoise.evaluation.pipeline import row_for
+    from carpal_denoise.registry import get_method
 
-        bar = tqdm(total=100, desc=spec.name, unit="%", leave=False, file=sys.stderr)
+    with Bar(spec.name, enabled=False if args.quiet else None) as bar:
+        bar.step(f"reading {Path(input_path).name}"
+                 + (f", adding noise {noise:g}" if noise is not None else ""))
+        case = load_case(input_path, noise=noise, noise_model=noise_model, seed=seed,
+                         clean_path=clean_path)
+        bar.step("starting", 0.0)
+        # evaluate() is this run followed by row_for; split here to show "measuring"
+        result = get_method(spec.name).run(case.noisy, case.F, preset=spec.preset,
+                                           topology=case.topology, callback=bar, **spec.params)
+        bar.step("measuring", 1.0)
+        row = row_for(case, result)
+        if args.out:
+            from carpal_denoise.mesh.io import write_mesh
 
-    def progress(p):
-        if bar is not None:
-            bar.n = round(100 * p.fraction)
-            bar.set_postfix_str(p.message[:40], refresh=True)
-
-    try:
-        row, result = evaluate(case, spec.name, preset=spec.preset, overrides=spec.params,
-                               callback=progress)
-    finally:
-        if bar is not None:
-            bar.close()
+            bar.step(f"writing {Path(args.out).name}", 1.0)
+            write_mesh(args.out, result.U, case.F, protect=inputs)
     row["preset"] = spec.row_preset
     protect = inputs
-    if args.out:
-        from carpal_denoise.mesh.io import write_mesh
-
-        write_mesh(args.out, result.U, case.F, protect=protect)
     if args.csv:
         write_csv(args.csv, [row], protect=protect)
     if session is not None and session.results:
@@ -463,9 +467,15 @@ def _cmd_info(args) -> int:
     from carpal_denoise.mesh.io import read_mesh
     from carpal_denoise.mesh.validate import mesh_report
 
-    V, F = read_mesh(args.mesh)
+    from carpal_denoise.cli.progress import Bar
+
+    with Bar("info", enabled=False if args.quiet else None) as bar:
+        bar.step(f"reading {Path(args.mesh).name}", 0.0)
+        V, F = read_mesh(args.mesh)
+        bar.step(f"checking {len(V):,} vertices, {len(F):,} faces", 0.5)
+        report = mesh_report(V, F)
     print(f"file: {args.mesh}")
-    for line in mesh_report(V, F).lines():
+    for line in report.lines():
         print(line)
     return 0
 
@@ -485,6 +495,7 @@ def build_parser(commands: dict[str, Command] | None = None) -> argparse.Argumen
     sub.add_parser("methods", help="list every method, its presets and parameters")
     p = sub.add_parser("info", help="report a mesh's size and defects")
     p.add_argument("mesh", metavar="MESH")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     for command in (commands or {}).values():
         sub.add_parser(command.name, help=command.help, add_help=False)
     return parser
@@ -495,7 +506,16 @@ def _silence_vtk() -> None:
 
 
 def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
-    print(f"warning: {message}", file=sys.stderr)
+    from carpal_denoise.cli.progress import write_line
+
+    write_line(f"warning: {message}", sys.stderr)
+
+
+def _clear_bars() -> None:
+    """Clear any progress bar still on screen, so an ``error:`` line stands alone."""
+    from carpal_denoise.cli.progress import clear_all
+
+    clear_all()
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -527,9 +547,11 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return _cmd_info(args)
         raise UsageError(f"unknown command {args.command!r}")
     except MeshError as exc:
+        _clear_bars()
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        _clear_bars()
         print("error: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # e.g. `carpal-denoise methods | head`: the reader left

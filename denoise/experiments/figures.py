@@ -395,6 +395,7 @@ def make_figures(
     which: Sequence[int] = EIGENVECTORS,
     laplacian: bool = True,
     log: Callable[[str], None] | None = None,
+    progress: Callable[[float, str], None] | None = None,
 ) -> dict[str, Path]:
     """Write every figure for one case into ``out_dir``.
 
@@ -418,6 +419,9 @@ def make_figures(
         Also draw Figures 1 and 3 (they depend on the mesh only).
     log : callable, optional
         Receives one line per step.
+    progress : callable, optional
+        ``progress(fraction, label)`` over the whole job (0..1): each step, and within a
+        method run the method's own :class:`~carpal_denoise.registry.Progress`.
 
     Returns
     -------
@@ -430,34 +434,51 @@ def make_figures(
     from carpal_denoise.registry import method_names
 
     say = log or (lambda _m: None)
+    tell = progress or (lambda _f, _m: None)
     out = Path(out_dir)
     if not out.is_dir():
         raise MeshError(f"{out}: folder does not exist")
     model, tag = case.model, _tag(case)
     base = case.clean if case.has_truth else case.noisy
     written: dict[str, Path] = {}
+    res: dict[str, np.ndarray] = dict(results or {})
+    if methods is None and results is None:
+        methods = [n for n in method_names() if n != "none"]
+    specs = [m if isinstance(m, MethodSpec) else MethodSpec(str(m)) for m in (methods or [])]
+    runs = [s for s in specs if s.key not in res]
+    # steps: Laplacian and eigenvectors, one per method run, comparison, error plots
+    total = (2 if laplacian else 0) + len(runs) + 2
+    done = [0]
+
+    def stage(label: str) -> None:
+        tell(done[0] / total, label)
+        done[0] += 1
+
     if laplacian:
+        stage("Figure 1: normalized Laplacian")
         say("normalized Laplacian (ours, paper preset)")
         L, active = normalized_laplacian(base, case.F, topology=case.topology)
         written["fig1"] = figure_sparsity(
             L, out / f"fig1_laplacian_sparsity_{model}.png",
             title=f"{model}: L = I - W of ours (paper preset)")
+        stage("Figure 3: eigenvectors")
         say(f"eigenvectors {', '.join(map(str, which))} (eigsh, shift-invert)")
         _, vecs = laplacian_eigenvectors(L, max(which))
         written["fig3"] = figure_eigenvectors(base, case.F, vecs, active,
                                               out / f"fig3_eigenvectors_{model}.png", which=which,
                                               title=f"{model}: eigenvectors of L (ours, paper)")
-    res: dict[str, np.ndarray] = dict(results or {})
-    if methods is None and results is None:
-        methods = [n for n in method_names() if n != "none"]
-    specs = [m if isinstance(m, MethodSpec) else MethodSpec(str(m)) for m in (methods or [])]
-    for spec in specs:
+    for spec in runs:
         label = spec.key
-        if label in res:
-            continue
         say(f"running {label}")
+        at = done[0]
+        stage(f"{label}: starting")
+
+        def inner(p, at=at, label=label):
+            tell((at + min(max(float(p.fraction), 0.0), 1.0)) / total, f"{label}: {p.message}")
+
         try:
-            _, r = evaluate(case, spec.name, preset=spec.preset, overrides=spec.params)
+            _, r = evaluate(case, spec.name, preset=spec.preset, overrides=spec.params,
+                            callback=inner)
         except MeshError:
             raise
         except Exception as exc:  # a method that fails is left out of the figures, said so
@@ -470,6 +491,7 @@ def make_figures(
         say(f"inset at ({center[0]:.4g}, {center[1]:.4g}, {center[2]:.4g}), radius {r:.4g}")
     else:
         center, r = np.asarray(inset[0], float), float(inset[1])
+    stage("Figures 6-8: comparison")
     if case.has_truth:
         panels = [("clean", case.clean), (f"noisy ({case.noise_model} {case.noise_level})"
                                           if case.noise_level is not None else "noisy", case.noisy)]
@@ -480,6 +502,7 @@ def make_figures(
         panels, case.F, out / f"fig6-8_comparison_{model}_{tag}.png", inset=(center, r),
         reference=base, title=f"{model} {tag}; inset centre ({center[0]:.3g}, {center[1]:.3g}, "
         f"{center[2]:.3g}) r={r:.3g}")
+    stage("Figures 9-13: errors" if case.has_truth else "displacement plot")
     if case.has_truth:
         errs = {"noisy": face_normal_errors(case.clean, case.noisy, case.F)}
         errs.update({k: face_normal_errors(case.clean, U, case.F) for k, U in res.items()})
@@ -498,4 +521,5 @@ def make_figures(
             disp, out / f"displacement_{model}_{tag}.png",
             title=f"{model}: real scan, no ground truth — displacement from the input (not an error)",
             quantity="|u - input| / bounding-box diagonal")
+    tell(1.0, "done")
     return written

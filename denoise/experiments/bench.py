@@ -38,6 +38,7 @@ from functools import lru_cache
 import numpy as np
 
 from carpal_denoise.evaluation.pipeline import Case, evaluate, load_case
+from carpal_denoise.evaluation.stats import mean_sd, paired_best
 from carpal_denoise.experiments.session import MeshRef, MethodSpec, Session
 from carpal_denoise.experiments.tune import DEFAULT_BUDGET, TUNE_SEED, TuneResult, search_space, tune
 from carpal_denoise.mesh.validate import MeshError
@@ -464,16 +465,8 @@ def session_from_bench(result: BenchResult) -> Session:
 
 
 # -------------------------------------------------------------- summary
-def _ok(v) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
 def _stats(values: Iterable) -> tuple[float, float, int]:
-    xs = np.array([float(v) for v in values if _ok(v)], dtype=np.float64)
-    if xs.size == 0:
-        return math.nan, math.nan, 0
-    sd = float(xs.std(ddof=1)) if xs.size > 1 else math.nan
-    return float(xs.mean()), sd, int(xs.size)
+    return mean_sd(values)
 
 
 def _groups(records: Sequence[Record]) -> list[tuple[tuple, list[tuple[tuple, list[Record]]]]]:
@@ -529,18 +522,24 @@ def _table1(records: Sequence[Record], scan: bool) -> list[dict]:
             for e in errors:
                 k = sum(1 for r in recs if r.error == e)
                 notes.append(f"{method}/{preset} failed on {k}/{len(recs)} runs: {e}")
+        verdicts = {}
         for c in cols:
             if c.startswith("disp_"):
                 continue  # moving the input less is not better or worse: not ranked
-            ranked = [r["cells"][c] for r in rows if r["method"] != "none" and r["cells"][c].n]
-            if ranked:
-                low = min(cell.mean for cell in ranked)
-                for cell in ranked:
-                    cell.best = cell.mean == low
+            # per contender, its value on each noise draw (a scan has one run, no draws)
+            per = {i: {("scan" if r.row["seed"] == "" else r.row["seed"]): r.row[c]
+                       for r in methods[i][1]}
+                   for i, row in enumerate(rows) if row["method"] != "none" and row["cells"][c].n}
+            v = paired_best(per)
+            verdicts[c] = v
+            # a scan's Q is exact (no noise draw to be lucky with); with noise, only a
+            # lead larger than the paired spread over seeds is marked
+            if v.decided or (scan and v.single):
+                rows[v.best]["cells"][c].best = True
         seeds = sorted({r.row["seed"] for _, rs in methods for r in rs if r.row["seed"] != ""})
         tables.append({"model": model, "vertices": nv, "faces": nf, "noise_model": nmodel,
                        "level": level, "scan": scan, "cols": cols, "rows": rows, "notes": notes,
-                       "seeds": seeds})
+                       "seeds": seeds, "verdicts": verdicts})
     return tables
 
 
@@ -555,7 +554,33 @@ def _caption(t: dict) -> str:
         return head + " — real scan, no ground truth: Q and displacement from the input only"
     seeds = t["seeds"]
     srange = f"seeds {seeds[0]}–{seeds[-1]}" if len(seeds) > 1 else f"seed {seeds[0]}" if seeds else ""
-    return f"{head} — {t['noise_model']} noise {t['level']} — mean ± sd over {len(seeds)} {srange}"
+    if len(seeds) > 1:
+        rule = ("bold: best mean only where its lead over the runner-up exceeds the paired "
+                "spread (sd over seeds of their per-seed difference)")
+    else:
+        rule = "one seed: no spread to judge a lead by, so no best is marked"
+    return (f"{head} — {t['noise_model']} noise {t['level']} — mean ± sd over {len(seeds)} "
+            f"{srange}; {rule}")
+
+
+def _verdict_notes(t: dict) -> list[str]:
+    """One line per ranked column: who leads whom, by how much, against which spread."""
+    out = []
+    for c, v in t["verdicts"].items():
+        if v.best is None or v.runner_up is None:
+            continue
+        best, runner = t["rows"][v.best], t["rows"][v.runner_up]
+        who = f"{best['method']}/{best['preset']} over {runner['method']}/{runner['preset']}"
+        if t["scan"]:
+            out.append(f"{_HEAD[c]}: {who} by {v.lead:.3g} (one run each, no noise draws)")
+        elif v.n < 2:
+            out.append(f"{_HEAD[c]}: {who} by {v.lead:.3g} on a single draw — not marked")
+        else:
+            mark = "marked" if v.decided else "not marked"
+            rel = ">" if v.decided else "≤"
+            out.append(f"{_HEAD[c]}: {who}, lead {v.lead:.3g} {rel} paired spread {v.spread:.3g} "
+                       f"over {v.n} seeds — {mark}")
+    return out
 
 
 def _table2(records: Sequence[Record]) -> list[dict]:
@@ -599,7 +624,11 @@ def _params_text(params: dict) -> str:
 
 
 def summary_markdown(result: BenchResult) -> str:
-    """Tables 1 and 2 (and the tuned values) as Markdown; best per column in bold."""
+    """Tables 1 and 2 (and the tuned values) as Markdown.
+
+    A best mean is bold only when its lead beats the paired spread over seeds
+    (:func:`carpal_denoise.evaluation.stats.paired_best`).
+    """
     lines = ["## Table 1 — denoising quality", ""]
     if result.config.scan:
         lines.append("Real scans: there is no clean mesh, so no error against ground truth is "
@@ -608,9 +637,13 @@ def summary_markdown(result: BenchResult) -> str:
                      "bounding-box diagonal (a measure of change, not of error, so not ranked). "
                      "**Bold**: lowest mean Q (the `none` row is not ranked).")
     else:
-        lines.append("Lower is better in every column; **bold** marks the best mean per column "
-                     "(the `none` row, the input itself, is not ranked). Eo: mean face-normal "
-                     "angle to the clean mesh in degrees; Ef: Eq. 21; Q: Eq. 22 (ideal 0.577).")
+        lines.append("Lower is better in every column. **Bold** marks the best mean of a column "
+                     "only when it is not luck: its lead over the runner-up (mean over seeds of "
+                     "the per-seed difference, same noise draw for both) must exceed the paired "
+                     "spread (the sd over seeds of that difference); otherwise no cell of the "
+                     "column is bold (see the line under each table). The `none` row, the input "
+                     "itself, is not ranked. Eo: mean face-normal angle to the clean mesh in "
+                     "degrees; Ef: Eq. 21; Q: Eq. 22 (ideal 0.577).")
     lines.append("")
     for t in _table1(result.records, result.config.scan):
         lines.append(f"**{_caption(t)}**")
@@ -626,6 +659,10 @@ def summary_markdown(result: BenchResult) -> str:
             lines.append(f"| {r['method']} | {r['preset']} | " + " | ".join(cells) + " |")
         for n in t["notes"]:
             lines.append(f"\n- {n}")
+        verdicts = _verdict_notes(t)
+        if verdicts:
+            lines.append("")
+            lines.append("Best: " + "; ".join(verdicts) + ".")
         lines.append("")
     lines += ["## Table 2 — run time", ""]
     lines.append("Seconds of the method alone per iteration (its own notion: outer iterations "
@@ -684,7 +721,7 @@ def _tex(s: str) -> str:
 
 
 def summary_latex(result: BenchResult) -> str:
-    """Tables 1 and 2 as LaTeX (booktabs); best per column in bold."""
+    """Tables 1 and 2 as LaTeX (booktabs); bold as in :func:`summary_markdown`, caption says so."""
     out = ["% carpal-denoise bench: Table 1 (quality) and Table 2 (run time); needs booktabs", ""]
     for t in _table1(result.records, result.config.scan):
         cols = t["cols"]
@@ -707,6 +744,8 @@ def summary_latex(result: BenchResult) -> str:
         out.append(r"\end{tabular}")
         for n in t["notes"]:
             out.append("% " + n.replace("\n", " "))
+        for n in _verdict_notes(t):
+            out.append("% best: " + n)
         out.append(r"\end{table}")
         out.append("")
     out.append(r"\begin{table}[ht]\centering")

@@ -139,6 +139,28 @@ def test_summary_marks_the_best_mean_and_not_the_input():
     assert r"\textbf{11.00 $\pm$ 1.41}" in tex and r"\begin{tabular}" in tex
     # Table 2: seconds per iteration 0.1 / 5
     assert "| a | default | 0.02 | 0.02 ± 0 | 5 | 0.1 | 2 |" in md
+    assert "lead 10 > paired spread 0 over 2 seeds — marked" in md
+    assert "paired spread (sd over seeds of their per-seed difference)" in tex
+
+
+def test_summary_does_not_mark_a_lead_within_the_paired_spread():
+    # Eo: a leads b by 0.23 on average but loses on seed 1 (paired sd 1.1): no bold.
+    # Ef: b leads a by 0.1 on every seed: bold.
+    recs = [_rec("a", 0, 10.0, 0.20, 0.7), _rec("a", 1, 12.0, 0.21, 0.7), _rec("a", 2, 11.0, 0.22, 0.7),
+            _rec("b", 0, 10.5, 0.10, 0.7), _rec("b", 1, 11.0, 0.11, 0.7), _rec("b", 2, 12.2, 0.12, 0.7)]
+    md = summary_markdown(bench.BenchResult(BenchConfig(["x"], seeds=3), recs))
+    table1 = md.split("## Table 2")[0]
+    lines = {ln.split("|")[1].strip(): ln for ln in table1.splitlines() if ln.startswith("| ")}
+    eo = [ln.split("|")[3] for ln in (lines["a"], lines["b"])]
+    assert not any("**" in c for c in eo), eo
+    assert "**0.1100 ± 0.0100**" in lines["b"]
+    assert "Q" in md and "**0.7000" not in table1  # equal Q: a tie is never marked
+    assert "Eo (deg): a/default over b/default, lead 0.233 ≤ paired spread" in md
+    # one seed: nothing can be judged, so nothing is bold, and the caption says why
+    one = summary_markdown(bench.BenchResult(BenchConfig(["x"], seeds=1), recs[::3]))
+    assert "**" not in "".join(ln for ln in one.split("## Table 2")[0].splitlines()
+                               if ln.startswith("| "))
+    assert "one seed: no spread to judge a lead by" in one
 
 
 def test_cli_bench_writes_csv_and_summaries(tmp_path, meshes):

@@ -23,6 +23,8 @@ __all__ = ["Bar", "write_line", "clear_all"]
 
 _ACTIVE: list[Bar] = []
 TICK_S = 0.5
+#: Least interval between redraws for a method's progress (a step always redraws).
+MIN_INTERVAL_S = 0.1
 
 
 def _clock(seconds: float) -> str:
@@ -65,6 +67,7 @@ class Bar:
         self._stop = threading.Event()
         self._bar = None
         self._thread = None
+        self._drawn_at = 0.0
         if self.enabled:
             from tqdm import tqdm
 
@@ -92,12 +95,17 @@ class Bar:
         self._draw()
 
     def update(self, fraction: float, label: str | None = None) -> None:
-        """Move the bar to ``fraction`` (0..1) within the current step."""
+        """Move the bar to ``fraction`` (0..1) within the current step.
+
+        Redrawn at most every :data:`MIN_INTERVAL_S` (methods may report thousands of
+        steps); the tick shows the latest value in between.
+        """
         with self._lock:
             self.fraction = min(max(float(fraction), 0.0), 1.0)
             if label is not None:
                 self.label = label
-        self._draw()
+        if time.perf_counter() - self._drawn_at >= MIN_INTERVAL_S:
+            self._draw()
 
     def __call__(self, progress: Any) -> None:
         """A method callback: takes a :class:`~carpal_denoise.registry.Progress`."""
@@ -145,6 +153,7 @@ class Bar:
             bar.n = round(1000 * self.fraction)
             bar.bar_format = self._format()
             bar.refresh()
+            self._drawn_at = time.perf_counter()
 
     def _tick(self) -> None:
         while not self._stop.wait(TICK_S):

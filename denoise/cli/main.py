@@ -464,10 +464,9 @@ def _cmd_methods(args) -> int:
 
 
 def _cmd_info(args) -> int:
+    from carpal_denoise.cli.progress import Bar
     from carpal_denoise.mesh.io import read_mesh
     from carpal_denoise.mesh.validate import mesh_report
-
-    from carpal_denoise.cli.progress import Bar
 
     with Bar("info", enabled=False if args.quiet else None) as bar:
         bar.step(f"reading {Path(args.mesh).name}", 0.0)

@@ -53,7 +53,8 @@ def test_run_shows_the_methods_own_progress_on_a_terminal(ball, tmp_path):
     shown = frames(tty)
     assert any(f.startswith("gnf:") and "reading ball.ply, adding noise 0.5" in f for f in shown)
     # the method's own fraction and label, elapsed time and an estimate of what is left
-    steps = [f for f in shown if re.search(r"guided filtering \d+/20 \[\d\d:\d\d elapsed, \d\d:\d\d left\]", f)]
+    step = re.compile(r"guided filtering \d+/20 \[\d\d:\d\d elapsed, \d\d:\d\d left\]")
+    steps = [f for f in shown if step.search(f)]
     assert steps, shown
     pct = [int(re.search(r"(\d+)%\|", f).group(1)) for f in steps]
     assert pct == sorted(pct) and 0 < pct[-1] <= 100

@@ -2,8 +2,12 @@
 
 Scriptable for figures and tests::
 
-    carpal-denoise view bone.ply --noise 0.5 --seed 1 --methods ours,bilateral \\
+    carpal-denoise view bone.ply --noise 0.5 --seed 1 --seeds 3 --methods ours,bilateral \\
         --screenshot grid.png --metrics-csv metrics.csv --exit-after-export
+
+In script mode (``--exit-after-export``) a progress bar runs on stderr when it is a
+terminal (not with ``--quiet``): the mean fraction of the methods and the latest
+method's own label.
 """
 
 from __future__ import annotations
@@ -35,6 +39,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-model", default="normal", choices=list(NOISE_MODELS),
                    help="noise model (default: normal)")
     p.add_argument("--seed", type=int, default=0, help="noise seed (default: 0)")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="noise draws per method, seeds SEED .. SEED+N-1: the views show the "
+                        "first, the table mean ± sd over all, the CSV one row per seed "
+                        "(default: 1)")
     p.add_argument("--methods", metavar="A,B:PRESET,…",
                    help="methods to show: NAME (all its views) or NAME:PRESET; default: all")
     p.add_argument("--color", default="angle", choices=list(COLOR_MODES),
@@ -47,6 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", default="1600x1000", metavar="WxH", help="window size (default: 1600x1000)")
     p.add_argument("--exit-after-export", action="store_true",
                    help="quit once the exports are written (status 2 on any error)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar in script mode")
     p.add_argument("--quit-after-first-frame", action="store_true", help=argparse.SUPPRESS)
     return p
 
@@ -58,7 +67,7 @@ def _options(args, parser):
     from .state import NoiseSettings
 
     try:
-        noise = NoiseSettings(args.noise, args.noise_model, args.seed)
+        noise = NoiseSettings(args.noise, args.noise_model, args.seed, args.seeds)
     except MeshError as exc:
         parser.error(str(exc))
     try:
@@ -105,9 +114,59 @@ def main(argv: list[str] | None = None) -> int:
     app = QApplication.instance() or QApplication(["carpal-denoise"])
     app.setApplicationName("carpal-denoise")
     win = MainWindow(options)
+    bar = _ScriptProgress(win) if options.exit_after_export and not args.quiet else None
     win.show()
-    app.exec()
+    try:
+        app.exec()
+    finally:
+        if bar is not None:
+            bar.close()
     return win.exit_code
+
+
+class _ScriptProgress:
+    """The terminal bar of script mode, fed by the window's signals (GUI thread only).
+
+    The fraction is the mean over the enabled methods (a finished one counts 1); the
+    label names the method that reported last and its own message.
+    """
+
+    def __init__(self, win):
+        from carpal_denoise.cli.progress import Bar
+
+        self.win = win
+        self.bar = Bar("view")
+        self.fractions: dict[str, float] = {}
+        if not self.bar.enabled:
+            return
+        self.bar.step("reading the mesh")
+        win.mesh_loaded.connect(lambda: self.bar.step("adding noise"))
+        win.runner.progressed.connect(self._progressed)
+        win.slot_finished.connect(self._finished)
+        win.all_finished.connect(self.close)
+        win.error_shown.connect(lambda _msg: self.close())  # before the error line
+
+    def _fraction(self) -> float:
+        keys = [s.key for s in self.win.state.enabled_slots()]
+        return sum(self.fractions.get(k, 0.0) for k in keys) / max(len(keys), 1)
+
+    def _progressed(self, key: str, progress) -> None:
+        from carpal_denoise.registry import Progress
+
+        if not key.startswith("slot:") or not isinstance(progress, Progress):
+            return
+        k = key[5:]
+        if not self.fractions:
+            self.bar.step("running", 0.0)
+        self.fractions[k] = float(progress.fraction)
+        self.bar.update(self._fraction(), f"{k} {progress.message}")
+
+    def _finished(self, key: str) -> None:
+        self.fractions[key] = 1.0
+        self.bar.update(self._fraction(), f"{key} done")
+
+    def close(self) -> None:
+        self.bar.close()
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -11,7 +11,8 @@ from carpal_denoise.evaluation.pipeline import write_csv
 from carpal_denoise.mesh.io import WRITE_FORMATS, atomic_write, write_mesh
 from carpal_denoise.mesh.validate import MeshError
 
-__all__ = ["write_png", "write_metrics_csv", "write_meshes", "mesh_filename"]
+__all__ = ["write_png", "write_metrics_csv", "write_summary_csv", "summary_path", "write_meshes",
+           "mesh_filename"]
 
 
 def write_png(path, image: np.ndarray, *, protect: Iterable = ()) -> Path:
@@ -41,6 +42,44 @@ def write_png(path, image: np.ndarray, *, protect: Iterable = ()) -> Path:
 def write_metrics_csv(path, rows: Iterable[Mapping], *, protect: Iterable = ()) -> Path:
     """The metric table as CSV with the CLI's columns (see ``evaluation.pipeline.write_csv``)."""
     return write_csv(path, list(rows), protect=protect)
+
+
+def summary_path(path) -> Path:
+    """Where the summary of a metrics CSV goes: ``metrics.csv`` -> ``metrics.summary.csv``."""
+    p = Path(path)
+    return p.with_name(p.stem + ".summary" + (p.suffix or ".csv"))
+
+
+def write_summary_csv(path, draws: Mapping[str, Sequence[Mapping]], *, protect: Iterable = ()) -> Path:
+    """The statistics over noise draws as CSV: one row per method view.
+
+    Columns: model, vertices, faces, noise_model, noise_level, seeds (space-separated),
+    draws, method, preset, params, then ``<metric>_mean``, ``<metric>_sd`` and
+    ``<metric>_best`` for every metric of the table (``best``: its lead over the
+    runner-up beats the paired spread over seeds; ``single draw``: best on one draw).
+    """
+    import csv
+    import io
+    import math
+
+    from .state import SUMMARY_HEAD, summary_rows
+    from .table import ranked_columns
+
+    cols = ranked_columns()
+    header = list(SUMMARY_HEAD) + [f"{c}_{k}" for c, _ in cols for k in ("mean", "sd", "best")]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for row in summary_rows(draws, cols):
+        cells = []
+        for h in header:
+            v = row.get(h, "")
+            cells.append("" if isinstance(v, float) and math.isnan(v)
+                         else repr(v) if isinstance(v, float) else str(v))
+        w.writerow(cells)
+    with atomic_write(path, protect=protect, mode="w") as fh:
+        fh.write(buf.getvalue())
+    return Path(path)
 
 
 def mesh_filename(model: str, method: str, preset: str, ext: str = ".ply") -> str:

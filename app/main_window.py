@@ -41,8 +41,10 @@ from . import export
 from .panels import ColorPanel, MethodPanel, NoisePanel, ReportPanel
 from .state import (
     COLOR_MODES,
+    MAX_DRAWS,
     SCAN_MODES,
     TRUTH_MODES,
+    DrawRow,
     NoiseSettings,
     SlotResult,
     ViewerState,
@@ -472,6 +474,10 @@ class MainWindow(QMainWindow):
         if isinstance(progress, SlotResult):  # the method is done, metrics follow
             self._slot_drawn(key[5:], progress)
             return
+        if isinstance(progress, DrawRow):  # one more noise draw measured
+            if self.state.slot(progress.key).enabled:
+                self.table_model.add_draw(progress.key, progress.row)
+            return
         self._fractions[key] = float(progress.fraction)
         if not self._progress_timer.isActive():
             # QProgressBar repaints synchronously on setValue: at most 10 updates a second
@@ -516,8 +522,8 @@ class MainWindow(QMainWindow):
                 self.grid.update_view(k, U=st.case.noisy)
         self.table_model.set_slots([(s.key, s.method, s.preset) for s in st.enabled_slots()])
         for s in st.enabled_slots():
-            if s.key in st.results:
-                self.table_model.set_result(s.key, st.results[s.key].row)
+            if s.key in st.results and st.results[s.key].measured:
+                self.table_model.set_draws(s.key, st.results[s.key].rows)
         self._recolor(render=False)
 
     def _noise_edited(self, noise: NoiseSettings) -> None:
@@ -559,6 +565,7 @@ class MainWindow(QMainWindow):
 
     def _case_ready(self, case) -> None:
         self.state.set_case(case)
+        self.table_model.set_expected(len(self.state.draws))
         for s in self.state.enabled_slots():
             self.grid.update_view(s.key, U=case.noisy)
         self._schedule_render()
@@ -585,7 +592,8 @@ class MainWindow(QMainWindow):
         self.table_model.clear_result(key)
         self.grid.update_view(key, title=st.view_title(key))
         self._fractions[f"slot:{key}"] = 0.0
-        self.runner.start(f"slot:{key}", slot_job, *slot_args(slot, st.case), priority=priority)
+        self.runner.start(f"slot:{key}", slot_job, *slot_args(slot, st.case, st.draws),
+                          priority=priority)
         self._update_progress()
 
     def _slot_drawn(self, key: str, res) -> None:
@@ -610,7 +618,7 @@ class MainWindow(QMainWindow):
             self._slot_drawn(key, res)
         self._drawn.discard(key)
         st.results[key] = res
-        self.table_model.set_result(key, res.row)
+        self.table_model.set_draws(key, res.rows)
         if st.scan:  # the title shows Q, known only now
             self.grid.update_view(key, title=st.view_title(key))
             self._schedule_render()
@@ -801,6 +809,8 @@ class MainWindow(QMainWindow):
         session = Session.for_run(st.mesh.path, methods=specs,
                                   noise_level=None if st.scan else st.noise.level,
                                   noise_model=st.noise.model, seed=st.noise.seed)
+        if not st.scan:
+            session.seeds = st.noise.seeds
         session.results = [dict(r) for r in st.rows()] if st.finished() else []
         return session
 
@@ -826,8 +836,13 @@ class MainWindow(QMainWindow):
         if ref.clean_path is not None:
             raise MeshError(f"{path}: the viewer does not open a noisy mesh with a separate "
                             "clean reference; use carpal-denoise run --session")
-        if len(s.meshes) > 1 or len(s.noise_levels) > 1 or len(s.seeds) > 1:
-            notes.append("a benchmark session: its first mesh, level and seed are shown")
+        seeds = [int(x) for x in s.seeds] or [0]
+        consecutive = seeds == list(range(seeds[0], seeds[0] + len(seeds)))
+        if len(s.meshes) > 1 or len(s.noise_levels) > 1:
+            notes.append("a benchmark session: its first mesh and level are shown")
+        if not consecutive:
+            notes.append(f"seeds {', '.join(map(str, seeds))} are not consecutive: "
+                         f"seed {seeds[0]} only is shown")
         keys = []
         for spec in s.methods:
             key = "noisy" if spec.name == "none" else f"{spec.name}:{spec.preset}"
@@ -846,7 +861,8 @@ class MainWindow(QMainWindow):
             panel.show_tuned("")
         scan = s.noise_level is None
         if not scan:
-            self.noise_panel.set_noise(NoiseSettings(s.noise_level, s.noise_model, s.seed))
+            draws = min(len(seeds), MAX_DRAWS) if consecutive else 1
+            self.noise_panel.set_noise(NoiseSettings(s.noise_level, s.noise_model, s.seed, draws))
         self._session_check = list(s.results) or None
         self.open_mesh(ref.path, scan=scan)
         if notes:
@@ -990,8 +1006,16 @@ class MainWindow(QMainWindow):
         return export.write_png(path, img, protect=self._protect())
 
     def export_csv(self, path) -> Path:
-        """Write the finished rows with the CLI's columns."""
-        return export.write_metrics_csv(path, self.state.rows(), protect=self._protect())
+        """Write the finished rows with the CLI's columns, one per noise draw.
+
+        With several draws the statistics go beside it, in ``<stem>.summary.csv``
+        (:func:`app.export.write_summary_csv`).
+        """
+        out = export.write_metrics_csv(path, self.state.rows(), protect=self._protect())
+        if self.state.draws is not None and len(self.state.draws) > 1:
+            export.write_summary_csv(
+                export.summary_path(path), self.state.draw_rows(), protect=self._protect())
+        return out
 
     def export_meshes(self, folder, ext: str = ".ply") -> list[Path]:
         st = self.state
@@ -1066,6 +1090,8 @@ class MainWindow(QMainWindow):
             if o.metrics_csv:
                 p = self.export_csv(o.metrics_csv)
                 print(f"wrote {p}", flush=True)
+                if self.state.draws is not None and len(self.state.draws) > 1:
+                    print(f"wrote {export.summary_path(p)}", flush=True)
         except (MeshError, OSError) as exc:
             self.exit_code = 2
             if o.exit_after_export:

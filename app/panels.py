@@ -32,7 +32,7 @@ from superqt import QDoubleSlider, QLabeledDoubleSlider, QLabeledSlider
 from carpal_denoise.evaluation.noise import NOISE_MODELS
 from carpal_denoise.registry import Param
 
-from .state import COLOR_MODES, COLORMAPS, NOISE_MAX, TRUTH_MODES, NoiseSettings, Slot
+from .state import COLOR_MODES, COLORMAPS, MAX_DRAWS, NOISE_MAX, TRUTH_MODES, NoiseSettings, Slot
 
 __all__ = ["ColorPanel", "MethodPanel", "NoisePanel", "ParamEditor", "ReportPanel", "make_editor"]
 
@@ -334,7 +334,7 @@ class MethodPanel(QGroupBox):
 
 
 class NoisePanel(QGroupBox):
-    """Noise level (spin box and slider, quick 0.5 and 0.7), model and seed."""
+    """Noise level (spin box and slider, quick 0.5 and 0.7), model, seed and number of seeds."""
 
     changed = Signal(object)  # NoiseSettings
 
@@ -368,10 +368,18 @@ class NoisePanel(QGroupBox):
         self.seed.setKeyboardTracking(False)
         self.seed.valueChanged.connect(self._emit)
         form.addRow("seed", self.seed)
+        self.draws = QSpinBox(self)
+        self.draws.setRange(1, MAX_DRAWS)
+        self.draws.setKeyboardTracking(False)
+        self.draws.setToolTip("noise draws per method, seeds seed … seed + N − 1: the views show "
+                              "the first, the table mean ± sd over all of them")
+        self.draws.valueChanged.connect(self._emit)
+        form.addRow("seeds", self.draws)
         self.set_noise(noise)
 
     def noise(self) -> NoiseSettings:
-        return NoiseSettings(self.level.value(), self.model.currentText(), self.seed.value())
+        return NoiseSettings(self.level.value(), self.model.currentText(), self.seed.value(),
+                             self.draws.value())
 
     def set_noise(self, noise: NoiseSettings) -> None:
         """Show ``noise`` without emitting :attr:`changed`."""
@@ -380,6 +388,7 @@ class NoisePanel(QGroupBox):
             self.level.setValue(noise.level)
             self.model.setCurrentText(noise.model)
             self.seed.setValue(noise.seed)
+            self.draws.setValue(noise.draws)
         finally:
             self._quiet = False
 

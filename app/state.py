@@ -9,7 +9,8 @@ model, level and seed.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+import threading
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -18,7 +19,8 @@ import numpy as np
 
 from carpal_denoise.evaluation.metrics import face_angle_error, vertex_distance
 from carpal_denoise.evaluation.noise import NOISE_MODELS, add_noise
-from carpal_denoise.evaluation.pipeline import Case, row_for
+from carpal_denoise.evaluation.pipeline import CSV_COLUMNS, Case, row_for
+from carpal_denoise.evaluation.stats import Verdict, mean_sd, paired_best
 from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.mesh.validate import MeshError, MeshReport, as_mesh, mesh_report
 from carpal_denoise.registry import Method, Result, all_methods, get_method
@@ -27,12 +29,16 @@ __all__ = [
     "COLOR_MODES",
     "COLORMAPS",
     "NOISE_MAX",
+    "MAX_DRAWS",
+    "DrawRow",
     "MeshData",
+    "NoiseDraws",
     "NoiseSettings",
     "Slot",
     "SlotResult",
     "ViewerState",
     "default_slots",
+    "column_stats",
     "grid_shape",
     "load_mesh_data",
     "make_case",
@@ -40,6 +46,7 @@ __all__ = [
     "measure",
     "parse_method_spec",
     "preview",
+    "summary_rows",
 ]
 
 #: Colouring of the surfaces: label and unit of the scalar bar (``None``: plain shading).
@@ -64,6 +71,8 @@ EXTRA_PRESETS = ("paper",)
 REPORT_LATER_FACES = 300_000
 #: Decimals kept of a noise level, so the GUI and the CLI pass the same float.
 NOISE_DECIMALS = 3
+#: Most noise draws (seeds) one view may be run on.
+MAX_DRAWS = 50
 
 
 @dataclass(frozen=True)
@@ -139,22 +148,36 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
 
 @dataclass(frozen=True)
 class NoiseSettings:
-    """How the noisy input is made from the clean mesh (see :func:`denoise.add_noise`)."""
+    """How the noisy inputs are made from the clean mesh (see :func:`denoise.add_noise`).
+
+    ``draws`` noise draws are made, with seeds ``seed .. seed + draws - 1``; the views
+    show the first, the table their mean ± sd.
+    """
 
     level: float = 0.5
     model: str = "normal"
     seed: int = 0
+    draws: int = 1
 
     def __post_init__(self):
         level = round(float(self.level), NOISE_DECIMALS)
         if not (0.0 <= level <= NOISE_MAX):
             raise MeshError(f"noise level must lie in [0, {NOISE_MAX}], got {self.level}")
+        if not (isinstance(self.draws, (int, np.integer)) and 1 <= self.draws <= MAX_DRAWS):
+            raise MeshError(f"the number of seeds must be a whole number in [1, {MAX_DRAWS}], "
+                            f"got {self.draws!r}")
+        object.__setattr__(self, "draws", int(self.draws))
         if self.model not in NOISE_MODELS:
             raise MeshError(
                 f"unknown noise model {self.model!r}; choose from {', '.join(NOISE_MODELS)}"
             )
         object.__setattr__(self, "level", level)
         object.__setattr__(self, "seed", int(self.seed))
+
+    @property
+    def seeds(self) -> list[int]:
+        """The seeds of the draws, ``seed .. seed + draws - 1``."""
+        return list(range(self.seed, self.seed + self.draws))
 
 
 def make_case(mesh: MeshData, noise: NoiseSettings) -> Case:
@@ -166,6 +189,51 @@ def make_case(mesh: MeshData, noise: NoiseSettings) -> Case:
                       topology=mesh.topology)
     return Case(mesh.model, mesh.F, noisy, mesh.V, noise.model, float(noise.level),
                 int(noise.seed), mesh.topology)
+
+
+class NoiseDraws:
+    """The noise draws of one input: ``case`` (seed ``s``) and seeds ``s + 1 .. s + n - 1``.
+
+    The further draws are made on first use, on the asking worker's thread, once for
+    every slot (a lock per draw); each equals :func:`make_case` with that seed, so
+    ``carpal-denoise run`` / ``bench`` with the same seed give the same rows.  A case
+    without noise (a real scan) has exactly one draw.
+
+    Parameters
+    ----------
+    case : Case
+        The first draw.
+    n : int
+        Number of draws.
+    """
+
+    def __init__(self, case: Case, n: int = 1):
+        self.first = case
+        self.n = 1 if case.noise_level is None or not case.has_truth else max(1, int(n))
+        self._cases: dict[int, Case] = {0: case}
+        self._locks = [threading.Lock() for _ in range(self.n)]
+
+    def __len__(self) -> int:
+        return self.n
+
+    @property
+    def seeds(self) -> list:
+        if self.first.seed is None:
+            return [None]
+        return [self.first.seed + i for i in range(self.n)]
+
+    def case(self, i: int) -> Case:
+        """Draw ``i`` (``0 <= i < n``)."""
+        if not 0 <= i < self.n:
+            raise IndexError(i)
+        with self._locks[i]:
+            if i not in self._cases:
+                c = self.first
+                noisy = add_noise(c.clean, c.F, c.noise_level, model=c.noise_model, seed=c.seed + i,
+                                  topology=c.topology)
+                self._cases[i] = Case(c.model, c.F, noisy, c.clean, c.noise_model, c.noise_level,
+                                      c.seed + i, c.topology)
+            return self._cases[i]
 
 
 def make_scan_case(mesh: MeshData) -> Case:
@@ -296,6 +364,9 @@ class SlotResult:
     distance : numpy.ndarray (n,)
         Per-vertex distance to the clean position, mesh units; for a real scan the
         displacement from the input instead (not an error).
+    draws : tuple of dict
+        The CSV rows of every noise draw, the first (``row``, what the view shows)
+        included; empty in the preview.
     """
 
     key: str
@@ -303,6 +374,14 @@ class SlotResult:
     result: Result
     angle: np.ndarray
     distance: np.ndarray
+    draws: tuple = ()
+
+    @property
+    def rows(self) -> list[dict]:
+        """Every draw's CSV row (``[row]`` when only one was run)."""
+        if self.draws:
+            return list(self.draws)
+        return [] if self.row is None else [self.row]
 
     @property
     def Eo(self) -> float:
@@ -337,6 +416,83 @@ def measure(key: str, case: Case, result: Result, draft: SlotResult | None = Non
     return SlotResult(key, row_for(case, result), result, draft.angle, draft.distance)
 
 
+@dataclass(frozen=True)
+class DrawRow:
+    """One noise draw of a slot measured (a worker yields it as draws come in)."""
+
+    key: str
+    index: int
+    row: dict
+
+
+def _seed_of(row: Mapping):
+    return "scan" if row.get("seed", "") == "" else row["seed"]
+
+
+def column_stats(draws: Mapping[str, Sequence[Mapping]], name: str, best: str | None = None
+                 ) -> tuple[dict[str, tuple[float, float, int]], Verdict | None]:
+    """Mean ± sd of one column per slot over its draws, and who is best.
+
+    Parameters
+    ----------
+    draws : mapping
+        ``{slot key: [CSV row of each draw so far]}``.
+    name : str
+        CSV column.
+    best : {'min', 'absmin'} or None
+        How the column is ranked; ``None``: not ranked.
+
+    Returns
+    -------
+    stats : dict
+        ``{key: (mean, sd, n)}`` (:func:`carpal_denoise.evaluation.stats.mean_sd`).
+    verdict : Verdict or None
+        :func:`carpal_denoise.evaluation.stats.paired_best` over the contenders (the
+        noisy input, method ``none``, is the reference, not a contender), draws paired
+        by seed; ``None`` for an unranked column.
+    """
+    stats = {k: mean_sd(r[name] for r in rows) for k, rows in draws.items() if rows}
+    if best is None:
+        return stats, None
+    per = {k: {_seed_of(r): r[name] for r in rows} for k, rows in draws.items()
+           if rows and rows[0]["method"] != "none"}
+    return stats, paired_best(per, absolute=best == "absmin")
+
+
+#: Columns of the summary CSV besides the per-column statistics.
+SUMMARY_HEAD = ("model", "vertices", "faces", "noise_model", "noise_level", "seeds", "draws",
+                "method", "preset", "params")
+
+
+def summary_rows(draws: Mapping[str, Sequence[Mapping]], columns: Sequence[tuple[str, str | None]]
+                 ) -> list[dict]:
+    """One summary row per slot: mean, sd and best verdict of every metric over the draws.
+
+    ``columns`` is ``[(CSV column, 'min' | 'absmin' | None)]``.  For each column the
+    row has ``<col>_mean``, ``<col>_sd`` and ``<col>_best``: ``best`` (the lead beats
+    the paired spread), ``single draw`` (best on one draw, spread unknown) or empty.
+    """
+    out = {}
+    for k, rows in draws.items():
+        if not rows:
+            continue
+        first = rows[0]
+        seeds = [r["seed"] for r in rows]
+        out[k] = {c: first[c] for c in SUMMARY_HEAD if c in CSV_COLUMNS}
+        out[k]["seeds"] = " ".join(str(x) for x in seeds)
+        out[k]["draws"] = len(rows)
+    for name, best in columns:
+        stats, verdict = column_stats(draws, name, best)
+        for k, (mean, sd, _n) in stats.items():
+            out[k][f"{name}_mean"] = mean
+            out[k][f"{name}_sd"] = sd
+            mark = ""
+            if verdict is not None and verdict.best == k:
+                mark = "best" if verdict.decided else "single draw" if verdict.single else ""
+            out[k][f"{name}_best"] = mark
+    return [out[k] for k in draws if k in out]
+
+
 def grid_shape(n: int, aspect: float = 16 / 9) -> tuple[int, int]:
     """Rows and columns for ``n`` views in a window of width/height ``aspect``."""
     n = max(int(n), 1)
@@ -366,6 +522,7 @@ class ViewerState:
         self.cmap = COLORMAPS[0]
         self.clim: tuple[float, float] | None = None  # None: automatic
         self.scan = False  # a real scan: no clean mesh, no injected noise
+        self.draws: NoiseDraws | None = None  # the noise draws of ``case``
 
     # ------------------------------------------------------------- queries
     def slot(self, key: str) -> Slot:
@@ -403,9 +560,16 @@ class ViewerState:
                    for s in self.enabled_slots())
 
     def rows(self) -> list[dict]:
-        """CSV rows of the finished enabled slots, in slot order."""
-        return [self.results[s.key].row for s in self.enabled_slots()
-                if s.key in self.results and self.results[s.key].measured]
+        """CSV rows of the finished enabled slots, in slot order; every draw of a slot,
+        by seed, in a row of its own (the order of ``bench``'s rows)."""
+        return [row for s in self.enabled_slots()
+                if s.key in self.results and self.results[s.key].measured
+                for row in self.results[s.key].rows]
+
+    def draw_rows(self) -> dict[str, list[dict]]:
+        """``{slot key: [CSV row of each draw]}`` of the finished enabled slots."""
+        return {s.key: self.results[s.key].rows for s in self.enabled_slots()
+                if s.key in self.results and self.results[s.key].measured}
 
     def scalars(self, key: str) -> np.ndarray | None:
         """Per-face angles or per-vertex distances of a view in the current colour mode."""
@@ -470,6 +634,8 @@ class ViewerState:
             return slot.title()
         if math.isnan(res.Eo):
             return slot.title()
+        if self.draws is not None and len(self.draws) > 1:  # the view shows the first draw
+            return f"{slot.title()} · Eo {res.Eo:.2f}° (seed {self.draws.seeds[0]})"
         return f"{slot.title()} · Eo {res.Eo:.2f}°"
 
     # ------------------------------------------------------------- edits
@@ -478,15 +644,19 @@ class ViewerState:
         self.mesh = mesh
         self.scan = bool(scan)
         self.case = None
+        self.draws = None
         self.results.clear()
 
     def set_noise(self, noise: NoiseSettings) -> None:
         self.noise = noise
         self.case = None
+        self.draws = None
         self.results.clear()
 
     def set_case(self, case: Case) -> None:
+        """Run on ``case`` and its further noise draws (``noise.draws``; one for a scan)."""
         self.case = case
+        self.draws = NoiseDraws(case, 1 if self.scan else self.noise.draws)
         self.results.clear()
 
     def invalidate(self, key: str) -> None:

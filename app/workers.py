@@ -23,7 +23,9 @@ from carpal_denoise.mesh.validate import MeshError
 from carpal_denoise.registry import Progress, get_method
 
 from .state import (
+    DrawRow,
     MeshData,
+    NoiseDraws,
     NoiseSettings,
     Slot,
     SlotResult,
@@ -54,29 +56,51 @@ def noise_job(mesh: MeshData, noise: NoiseSettings) -> Case:
 
 
 def slot_job(
-    key: str, method: str, preset: str, overrides: dict, case: Case
-) -> Generator[Progress | SlotResult, None, SlotResult]:
-    """Run one method on a case, yielding its progress; return the measured result.
+    key: str, method: str, preset: str, overrides: dict, case: Case, draws: NoiseDraws | None = None
+) -> Generator[Progress | SlotResult | DrawRow, None, SlotResult]:
+    """Run one method on a case and its further noise draws; return the measured result.
 
-    After the method's last step, a :class:`SlotResult` without CSV row is yielded
-    (the view can be drawn while the metrics are computed).  Closing this generator
-    closes the method's generator at its current ``yield``.
+    Yields the method's progress (its fraction spread over the draws).  After the first
+    draw's last step, a :class:`SlotResult` without CSV row is yielded (the view, which
+    shows the first draw, can be drawn while the metrics are computed); with several
+    draws, a :class:`DrawRow` follows each measured draw.  The result is the first
+    draw's, with every draw's row in ``draws``.  Closing this generator closes the
+    method's generator at its current ``yield``.
     """
-    gen = get_method(method).steps(case.noisy, case.F, preset=preset, topology=case.topology,
-                                   **overrides)
-    try:
-        while True:
-            try:
-                progress = next(gen)
-            except StopIteration as stop:
-                result = stop.value
-                break
-            yield progress
-    finally:
-        gen.close()
-    draft = preview(key, case, result)
-    yield draft
-    return measure(key, case, result, draft)
+    from dataclasses import replace
+
+    from carpal_denoise.evaluation.pipeline import row_for
+
+    draws = draws if draws is not None else NoiseDraws(case, 1)
+    n = len(draws)
+    first, rows = None, []
+    for i in range(n):
+        c = case if i == 0 else draws.case(i)
+        gen = get_method(method).steps(c.noisy, c.F, preset=preset, topology=c.topology,
+                                       **overrides)
+        try:
+            while True:
+                try:
+                    p = next(gen)
+                except StopIteration as stop:
+                    result = stop.value
+                    break
+                if n > 1:
+                    p = Progress((i + p.fraction) / n, f"seed {c.seed}: {p.message}", p.iteration)
+                yield p
+        finally:
+            gen.close()
+        if i == 0:
+            draft = preview(key, c, result)
+            yield draft
+            first = measure(key, c, result, draft)
+            row = first.row
+        else:
+            row = row_for(c, result)
+        rows.append(row)
+        if n > 1:
+            yield DrawRow(key, i, row)
+    return replace(first, draws=tuple(rows))
 
 
 def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
@@ -250,6 +274,6 @@ class _Relay(QObject):
         self.deleteLater()
 
 
-def slot_args(slot: Slot, case: Case) -> tuple:
+def slot_args(slot: Slot, case: Case, draws: NoiseDraws | None = None) -> tuple:
     """Arguments of :func:`slot_job` for a slot (copied, so later edits do not leak in)."""
-    return (slot.key, slot.method, slot.preset, dict(slot.overrides), case)
+    return (slot.key, slot.method, slot.preset, dict(slot.overrides), case, draws)

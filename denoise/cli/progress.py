@@ -4,8 +4,8 @@ One tqdm line on stderr, shown only when stderr is a terminal and ``--quiet`` wa
 given: nothing reaches a pipe or a file.  It shows the fraction and label of the work
 under way (a method's own :class:`~carpal_denoise.registry.Progress`, e.g. ``gnf:
 guided filtering 7/20``), the time since the command started and an estimate of what is
-left of the current step (from its fraction and its own elapsed time; ``?`` until the
-step reports a fraction).  A background tick redraws the line twice a second, so the
+left of the current step (its remaining fraction at the rate since its last report at
+the starting fraction; ``?`` until it reports more).  A background tick redraws the line twice a second, so the
 clock moves while a step computes without reporting.
 
 Lines printed while a bar is up go through :func:`write_line`, which clears the bar
@@ -104,6 +104,9 @@ class Bar:
             self.fraction = min(max(float(fraction), 0.0), 1.0)
             if label is not None:
                 self.label = label
+            if self.fraction <= self._step_f0:
+                # still at the step's start (set-up work): the rate is measured from here
+                self._step_t0 = time.perf_counter()
         if time.perf_counter() - self._drawn_at >= MIN_INTERVAL_S:
             self._draw()
 
@@ -112,7 +115,11 @@ class Bar:
         self.update(progress.fraction, progress.message)
 
     def remaining(self) -> float | None:
-        """Seconds the current step still needs at its rate so far (``None``: unknown)."""
+        """Seconds the current step still needs at its rate so far (``None``: unknown).
+
+        The rate is measured from the step's last report at its starting fraction, so
+        set-up work reported at 0 (e.g. gnf's patches) does not count as progress.
+        """
         done = self.fraction - self._step_f0
         if done <= 0:
             return None

@@ -5,8 +5,8 @@ given: nothing reaches a pipe or a file.  It shows the fraction and label of the
 under way (a method's own :class:`~carpal_denoise.registry.Progress`, e.g. ``gnf:
 guided filtering 7/20``), the time since the command started and an estimate of what is
 left of the current step (its remaining fraction at the rate since its last report at
-the starting fraction; ``?`` until it reports more).  A background tick redraws the line twice a second, so the
-clock moves while a step computes without reporting.
+the starting fraction; ``?`` until it reports more).  A background tick redraws the
+line twice a second, so the clock moves while a step computes without reporting.
 
 Lines printed while a bar is up go through :func:`write_line`, which clears the bar
 first; an error line is printed only after :meth:`Bar.close`, which clears the line.

@@ -101,3 +101,46 @@ def test_the_bar_is_cleared_before_the_error_line(tmp_path):
     line = after.splitlines()[0]
     assert "bad.ply" in line and "%|" not in line
     assert after.strip().count("\n") == 0  # one line
+
+
+class _Tty:
+    """A terminal-like stream that keeps what it gets."""
+
+    def __init__(self):
+        self.parts = []
+
+    def write(self, s):
+        self.parts.append(s)
+
+    def flush(self):
+        pass
+
+    def isatty(self):
+        return True
+
+
+def test_the_estimate_ignores_set_up_reported_at_the_start(monkeypatch):
+    from carpal_denoise.cli import progress
+
+    now = [100.0]
+    monkeypatch.setattr(progress.time, "perf_counter", lambda: now[0])
+    monkeypatch.setattr(progress, "TICK_S", 3600.0)  # no redraws from the tick here
+    stream = _Tty()
+    bar = progress.Bar("m", stream=stream)
+    assert bar.enabled
+    bar.step("starting", 0.0)
+    assert bar.remaining() is None
+    now[0] += 30.0  # set-up, reported at fraction 0
+    bar.update(0.0, "patches ready")
+    now[0] += 10.0
+    bar.update(0.25, "1/4")
+    assert bar.remaining() == pytest.approx(30.0)  # 10 s per quarter, not 40
+    assert "1/4 [00:40 elapsed, 00:30 left]" in bar.text()
+    bar.close()
+    assert "".join(stream.parts).endswith("\r")
+    # not a terminal: no bar at all
+    plain = _Tty()
+    plain.isatty = lambda: False
+    with progress.Bar("m", stream=plain) as quiet:
+        quiet.update(0.5, "x")
+    assert plain.parts == []

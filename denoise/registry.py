@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
 import time
 import warnings
 from collections.abc import Callable, Generator, Mapping
@@ -368,7 +369,10 @@ def _load_entry_point(ep) -> None:
 
 
 def _load_providers() -> None:
-    """Load every method of the entry-point group once, in entry-point order."""
+    """Load every method of the entry-point group once, in entry-point order.
+
+    Failures are warned about once, by the main process (not again by bench workers).
+    """
     global _LOADED
     if _LOADED:
         return
@@ -377,6 +381,8 @@ def _load_providers() -> None:
 
     for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
         _load_entry_point(ep)
+    if multiprocessing.parent_process() is not None:
+        return  # a worker process (bench's): its parent has reported the failures once
     for name, reason in _LOAD_ERRORS.items():
         warnings.warn(f"method plug-in {name!r} failed to load ({reason})", PluginWarning, stacklevel=3)
 
@@ -396,6 +402,8 @@ def method_names() -> list[str]:
 def get_method(name: str) -> Method:
     """The method registered under ``name``; MeshError naming the choices otherwise."""
     _load_providers()
+    if name not in _REGISTRY and name in _LOAD_ERRORS:
+        raise MeshError(f"method {name!r} failed to load ({_LOAD_ERRORS[name]})")
     if name not in _REGISTRY:
         raise MeshError(f"unknown method {name!r}; choose from {', '.join(method_names())}")
     return _REGISTRY[name]

@@ -268,9 +268,10 @@ def _floats(text: str, count: int | None, what: str) -> list[float]:
 
 def _cmd_figures(args) -> int:
     from carpal_denoise.evaluation.pipeline import load_case
-    from carpal_denoise.experiments.figures import make_figures
+    from carpal_denoise.experiments.figures import make_figures, require_plotting
     from carpal_denoise.experiments.session import parse_methods
 
+    require_plotting()  # before any folder is made
     inset = None
     if args.inset is not None:
         x, y, z, r = _floats(args.inset, 4, "--inset")

@@ -49,11 +49,25 @@ __all__ = [
     "figure_comparison",
     "figure_errors",
     "make_figures",
+    "require_plotting",
 ]
 
 #: Eigenvectors shown in Figure 3 (1-based, by increasing eigenvalue), as in the paper.
 EIGENVECTORS = (2, 8, 15, 20)
 _PANEL = (420, 420)  # pixels per rendered panel
+
+
+#: What drawing needs beyond the core: the ``gui`` extra.
+_PLOTTING_MODULES = ("matplotlib", "pyvista")
+
+
+def require_plotting() -> None:
+    """Raise MeshError naming the missing packages when the ``gui`` extra is absent."""
+    import importlib.util
+
+    missing = [m for m in _PLOTTING_MODULES if importlib.util.find_spec(m) is None]
+    if missing:
+        raise MeshError(f"figures need {', '.join(missing)}: pip install 'carpal-denoise[gui]'")
 
 
 # ------------------------------------------------------------------ numerics
@@ -429,6 +443,7 @@ def make_figures(
     from carpal_denoise.experiments.session import MethodSpec
     from carpal_denoise.registry import method_names
 
+    require_plotting()
     say = log or (lambda _m: None)
     out = Path(out_dir)
     if not out.is_dir():

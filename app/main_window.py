@@ -38,7 +38,7 @@ from carpal_denoise.mesh.io import READ_FORMATS, WRITE_FORMATS, default_mesh_pat
 from carpal_denoise.mesh.validate import MeshError
 
 from . import export
-from .panels import ColorPanel, MethodPanel, NoisePanel, ReportPanel
+from .panels import ColorPanel, MethodPanel, NoisePanel, PluginErrors, ReportPanel
 from .state import (
     COLOR_MODES,
     SCAN_MODES,
@@ -205,6 +205,8 @@ class MainWindow(QMainWindow):
     def _build_docks(self) -> None:
         controls = QWidget()
         lay = QVBoxLayout(controls)
+        self.plugin_errors = PluginErrors()  # failed method plug-ins, by name
+        lay.addWidget(self.plugin_errors)
         self.noise_panel = NoisePanel(self.state.noise)
         self.noise_panel.changed.connect(self._noise_edited)
         lay.addWidget(self.noise_panel)

@@ -30,11 +30,12 @@ from PySide6.QtWidgets import (
 from superqt import QDoubleSlider, QLabeledDoubleSlider, QLabeledSlider
 
 from carpal_denoise.evaluation.noise import NOISE_MODELS
-from carpal_denoise.registry import Param
+from carpal_denoise.registry import Param, load_errors
 
 from .state import COLOR_MODES, COLORMAPS, NOISE_MAX, TRUTH_MODES, NoiseSettings, Slot
 
-__all__ = ["ColorPanel", "MethodPanel", "NoisePanel", "ParamEditor", "ReportPanel", "make_editor"]
+__all__ = ["ColorPanel", "MethodPanel", "NoisePanel", "ParamEditor", "PluginErrors", "ReportPanel",
+           "make_editor"]
 
 # Slider positions per decade on a log scale.
 _LOG_STEPS = 200
@@ -498,3 +499,20 @@ class ReportPanel(QWidget):
 
     def show_report(self, title: str, lines: list[str]) -> None:
         self.text.setPlainText("\n".join([title, ""] + lines))
+
+
+class PluginErrors(QLabel):
+    """One line per method plug-in that failed to load (:func:`~carpal_denoise.registry.load_errors`);
+    hidden when every plug-in loaded."""
+
+    def __init__(self, parent: QWidget | None = None):
+        super().__init__(parent)
+        self.errors = load_errors()
+        self.setWordWrap(True)
+        self.setTextFormat(Qt.TextFormat.PlainText)
+        self.setTextInteractionFlags(Qt.TextInteractionFlag.TextSelectableByMouse)
+        self.setStyleSheet("color: #e8a33d;")
+        self.setText("\n".join(f"method plug-in {name!r} failed to load: {reason}"
+                                for name, reason in self.errors.items()))
+        if not self.errors:
+            self.hide()  # (not setVisible(True) otherwise: that would open it as a window)

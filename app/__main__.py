@@ -1,4 +1,4 @@
-"""``carpal-denoise view [MESH]`` / ``python -m app``: open the comparison viewer.
+"""``carpal-denoise view [MESH]`` / ``python -m carpal_denoise.app``: open the comparison viewer.
 
 Scriptable for figures and tests::
 

@@ -1,4 +1,4 @@
-"""The viewer's Figures menu, run in a child process: ``python -m app.figure_proc INPUT.npz``.
+"""The viewer's Figures menu, run in a child process: ``python -m carpal_denoise.app.figure_proc INPUT.npz``.
 
 :func:`carpal_denoise.experiments.figures.make_figures` draws with matplotlib and an off-screen VTK window.
 Run inside the viewer it would either block the GUI thread for seconds or touch VTK
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args = sys.argv[1:] if argv is None else list(argv)
     if len(args) != 1:
-        print("usage: python -m app.figure_proc INPUT.npz", file=sys.stderr)
+        print("usage: python -m carpal_denoise.app.figure_proc INPUT.npz", file=sys.stderr)
         return 2
     try:
         case, results, out, laplacian = read_input(args[0])

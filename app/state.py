@@ -139,7 +139,7 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
 
 @dataclass(frozen=True)
 class NoiseSettings:
-    """How the noisy input is made from the clean mesh (see :func:`denoise.add_noise`)."""
+    """How the noisy input is made from the clean mesh (see :func:`carpal_denoise.add_noise`)."""
 
     level: float = 0.5
     model: str = "normal"

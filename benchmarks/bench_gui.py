@@ -1,6 +1,6 @@
 """Viewer responsiveness benchmark (a script, not a timed test).
 
-1. Launch to first frame: wall time from starting ``python -m app`` (default bone)
+1. Launch to first frame: wall time from starting ``python -m carpal_denoise.app`` (default bone)
    to the first drawn frame with the mesh, over several launches.
 2. Slider change -> redrawn ``ours`` view: time from moving one of ``ours``'s sliders
    to the end of the render that shows the new result, on a mesh of about 15k vertices
@@ -50,7 +50,7 @@ def bench_launch(n: int, mesh: str | None) -> tuple[list[float], list[float]]:
     after the first frame) is less sensitive to other work on the machine.
     """
     wall, cpu = [], []
-    cmd = [sys.executable, "-m", "app", "--quit-after-first-frame"] + ([mesh] if mesh else [])
+    cmd = [sys.executable, "-m", "carpal_denoise.app", "--quit-after-first-frame"] + ([mesh] if mesh else [])
     for _ in range(n):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()

@@ -507,15 +507,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = _plugin_commands()
     parser = build_parser(commands)
     try:
-        if argv and argv[0] in commands:
-            return int(commands[argv[0]].main(argv[1:]) or 0)
-        args = parser.parse_args(argv)
-        if args.command is None:
-            parser.print_help()
-            return 2
         with warnings.catch_warnings():
             warnings.simplefilter("default")
-            warnings.showwarning = _show_warning
+            warnings.showwarning = _show_warning  # one `warning:` line each, plug-in commands too
+            if argv and argv[0] in commands:
+                return int(commands[argv[0]].main(argv[1:]) or 0)
+            args = parser.parse_args(argv)
+            if args.command is None:
+                parser.print_help()
+                return 2
             if args.command == "run":
                 return _cmd_run(args)
             if args.command == "bench":

@@ -8,11 +8,12 @@ parameters and a table row; the broken entry point is one line in the controls.
 
 from __future__ import annotations
 
+import csv
 import json
 
 import numpy as np
 import pytest
-from plugin_project import BROKEN, BROKEN_MODULE, PLUGIN, install_plugin
+from plugin_project import BROKEN, BROKEN_MODULE, PLUGIN, cli, install_plugin
 from PySide6.QtCore import QSettings
 
 from carpal_denoise import registry
@@ -89,3 +90,22 @@ def test_plugin_gets_a_view_a_panel_and_a_row(qtbot, tmp_path, sphere_path, plug
         steps.slider.setValue(9)
     row = win.state.results[KEY].row
     assert json.loads(row["params"])["steps"] == 9 == row["iterations"]
+
+
+def test_view_command_shows_the_plugin_and_warns_once(tmp_path):
+    """``carpal-denoise view`` in a fresh process with the plug-in installed."""
+    site = install_plugin(tmp_path / "plugin")
+    png, table = tmp_path / "grid.png", tmp_path / "grid.csv"
+    done = cli("view", "--methods", PLUGIN, "--noise", "0.5", "--screenshot", png, "--metrics-csv", table,
+               "--size", "900x600", "--exit-after-export", site=site, cwd=tmp_path)
+    assert done.returncode == 0, done.stderr
+    warnings = [line for line in done.stderr.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and f"{BROKEN!r}" in warnings[0], done.stderr
+    assert "PluginWarning" not in done.stderr and "Traceback" not in done.stderr
+    rows = {r["method"]: r for r in csv.DictReader(table.open())}
+    assert set(rows) == {"none", PLUGIN}
+    assert float(rows[PLUGIN]["Eo_deg"]) < 0.5 * float(rows["none"]["Eo_deg"])
+    from PIL import Image
+
+    img = np.asarray(Image.open(png).convert("RGB")).astype(int)
+    assert (np.abs(img - BACKGROUND).sum(axis=2) > 40).mean() > 0.05  # views drawn

@@ -148,7 +148,7 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
 
 @dataclass(frozen=True)
 class NoiseSettings:
-    """How the noisy inputs are made from the clean mesh (see :func:`denoise.add_noise`).
+    """How the noisy inputs are made from the clean mesh (see :func:`carpal_denoise.add_noise`).
 
     ``draws`` noise draws are made, with seeds ``seed .. seed + draws - 1``; the views
     show the first, the table their mean ± sd.

@@ -275,9 +275,10 @@ def _floats(text: str, count: int | None, what: str) -> list[float]:
 
 def _cmd_figures(args) -> int:
     from carpal_denoise.evaluation.pipeline import load_case
-    from carpal_denoise.experiments.figures import make_figures
+    from carpal_denoise.experiments.figures import make_figures, require_plotting
     from carpal_denoise.experiments.session import parse_methods
 
+    require_plotting()  # before any folder is made
     inset = None
     if args.inset is not None:
         x, y, z, r = _floats(args.inset, 4, "--inset")
@@ -532,15 +533,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     commands = _plugin_commands()
     parser = build_parser(commands)
     try:
-        if argv and argv[0] in commands:
-            return int(commands[argv[0]].main(argv[1:]) or 0)
-        args = parser.parse_args(argv)
-        if args.command is None:
-            parser.print_help()
-            return 2
         with warnings.catch_warnings():
             warnings.simplefilter("default")
-            warnings.showwarning = _show_warning
+            warnings.showwarning = _show_warning  # one `warning:` line each, plug-in commands too
+            if argv and argv[0] in commands:
+                return int(commands[argv[0]].main(argv[1:]) or 0)
+            args = parser.parse_args(argv)
+            if args.command is None:
+                parser.print_help()
+                return 2
             if args.command == "run":
                 return _cmd_run(args)
             if args.command == "bench":

@@ -107,8 +107,9 @@ def _add_bench(sub) -> None:
         "bench",
         help="Tables 1-2: every mesh x noise level x seed x method, mean ± sd over seeds",
         description=(
-            "Run every MESH x noise level x seed x method in parallel processes, write one CSV "
-            "row per run (the `run` columns) and print Table 1 (Eo, Ef, Q as mean ± sd over the "
+            "Run every MESH x noise level x seed x method on Dask (a local cluster, or an existing "
+            "one with --scheduler), append one CSV row per finished run (the `run` columns; "
+            "--resume continues an interrupted CSV) and print Table 1 (Eo, Ef, Q as mean ± sd over the "
             "evaluation seeds 0..N-1, best per column in bold) and Table 2 (seconds per "
             "iteration, iteration counts). --tune also tunes every method on noise seed "
             f"{TUNE_SEED} (never an evaluation seed) and reports it at its preset and tuned. "
@@ -131,8 +132,18 @@ def _add_bench(sub) -> None:
                         "Q and displacement from the input only")
     p.add_argument("--csv", metavar="OUT", help="write one row per run")
     p.add_argument("--summary", metavar="OUT", help="write the tables as Markdown (.md) or LaTeX (.tex)")
-    p.add_argument("--jobs", type=int, metavar="N",
-                   help="worker processes (default: number of CPUs; 1 = no subprocesses)")
+    p.add_argument("--resume", action="store_true",
+                   help="keep the rows already in --csv and run only the missing ones (runs are "
+                        "matched on mesh sha256, noise model, level, seed, method, preset and params)")
+    c = p.add_mutually_exclusive_group()
+    c.add_argument("--jobs", type=int, metavar="N",
+                   help="a local Dask cluster of N single-threaded worker processes (default: number "
+                        "of CPUs; 1 = everything in this process, for clean timings)")
+    c.add_argument("--scheduler", metavar="tcp://HOST:PORT",
+                   help="run on the existing Dask cluster of this scheduler (`dask scheduler`)")
+    c.add_argument("--scheduler-file", metavar="FILE",
+                   help="run on the Dask cluster whose scheduler wrote FILE "
+                        "(`dask scheduler --scheduler-file FILE`)")
     p.add_argument("--session", metavar="FILE", help="take meshes, noise, seeds, methods and tuning "
                    "(and tuned values) from a saved session")
     p.add_argument("--save-session", metavar="FILE",
@@ -141,7 +152,6 @@ def _add_bench(sub) -> None:
 
 
 def _cmd_bench(args) -> int:
-    from carpal_denoise.evaluation.pipeline import write_csv
     from carpal_denoise.experiments.bench import (
         BenchConfig,
         config_from_session,
@@ -201,9 +211,11 @@ def _cmd_bench(args) -> int:
         elif not args.quiet:
             print(f"note: {msg}", file=sys.stderr)
 
-    result = run_bench(cfg, jobs=args.jobs, progress=False if args.quiet else None, log=note)
-    if args.csv:
-        write_csv(args.csv, result.rows, protect=inputs)
+    if args.resume and not args.csv:
+        raise UsageError("--resume needs --csv (the file to resume)")
+    result = run_bench(cfg, jobs=args.jobs, scheduler=args.scheduler, scheduler_file=args.scheduler_file,
+                       csv=args.csv, resume=args.resume, protect=inputs,
+                       progress=False if args.quiet else None, log=note)
     text = summary_markdown(result)
     if args.summary:
         from carpal_denoise.mesh.io import atomic_write

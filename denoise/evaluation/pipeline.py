@@ -25,7 +25,8 @@ from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.mesh.validate import MeshError, as_mesh
 from carpal_denoise.registry import Progress, Result, get_method
 
-__all__ = ["CSV_COLUMNS", "Case", "make_case", "load_case", "evaluate", "write_csv", "format_row"]
+__all__ = ["CSV_COLUMNS", "Case", "make_case", "load_case", "evaluate", "write_csv", "format_row",
+           "parse_row"]
 
 CSV_COLUMNS = (
     "model", "vertices", "faces", "noise_model", "noise_level", "seed", "method", "preset",
@@ -165,6 +166,38 @@ def _cell(value) -> str:
 def format_row(row: Mapping) -> list[str]:
     """CSV cells of a row: floats at full precision, NaN as an empty cell."""
     return [_cell(row[c]) for c in CSV_COLUMNS]
+
+
+_INT_COLUMNS = ("vertices", "faces", "iterations")
+_FLOAT_COLUMNS = ("Eo_deg", "Ef", "Q", "mean_dist", "hausdorff", "volume_change", "seconds")
+
+
+def parse_row(cells: Mapping[str, str]) -> dict:
+    """A row read back from CSV text (the inverse of :func:`format_row`).
+
+    Empty metric cells become NaN; an empty ``noise_level``, ``seed`` or ``flipped`` cell
+    stays ``''`` (no injected noise, no ground truth), as in the rows :func:`row_for` makes
+    for such runs.
+    """
+
+    def num(text: str, kind):
+        try:
+            return kind(text)
+        except ValueError:
+            raise MeshError(f"not a number in a CSV row: {text!r}") from None
+
+    row = {c: cells[c] for c in CSV_COLUMNS}
+    for c in _INT_COLUMNS:
+        row[c] = num(row[c], int)
+    for c in _FLOAT_COLUMNS:
+        row[c] = math.nan if row[c] == "" else num(row[c], float)
+    if row["noise_level"] != "":
+        row["noise_level"] = num(row["noise_level"], float)
+    if row["seed"] != "":
+        row["seed"] = num(row["seed"], int)
+    if row["flipped"] != "":
+        row["flipped"] = num(row["flipped"], int)
+    return row
 
 
 def csv_text(rows: Iterable[Mapping]) -> str:

@@ -2,7 +2,10 @@
 
 Every mesh x noise level x evaluation seed x method runs through
 :func:`carpal_denoise.evaluation.pipeline.evaluate` (so a bench row equals the ``run`` row of the same
-input), in parallel worker processes.  Evaluation seeds are ``0 .. N-1``; tuning
+input), in this process (``jobs=1``) or on Dask distributed: a local cluster of worker
+processes or an existing cluster (:mod:`carpal_denoise.experiments.executor`).  With a CSV,
+every row is appended as soon as its run finishes, and ``resume=True`` runs only the rows
+that are not in it yet.  Evaluation seeds are ``0 .. N-1``; tuning
 (``tune=True``) draws its noise with :data:`carpal_denoise.experiments.tune.TUNE_SEED` instead, and every
 method is then reported twice: at its preset and tuned (CSV ``preset`` column
 ``tuned``; the ``params`` cell shows the values).
@@ -24,20 +27,18 @@ Example
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import json
 import math
-import multiprocessing
 import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import numpy as np
 
-from carpal_denoise.evaluation.pipeline import Case, evaluate, load_case
+from carpal_denoise.evaluation.pipeline import Case, evaluate, make_case
+from carpal_denoise.experiments.executor import ClusterError, RowLog, open_runner, row_key, run_key
 from carpal_denoise.experiments.session import MeshRef, MethodSpec, Session
 from carpal_denoise.experiments.tune import DEFAULT_BUDGET, TUNE_SEED, TuneResult, search_space, tune
 from carpal_denoise.mesh.validate import MeshError
@@ -105,8 +106,10 @@ class BenchConfig:
 
     def validate(self) -> list[MeshRef]:
         """Check everything cheap before any work starts; return the mesh references."""
+        return self._read()[0]
+
+    def _check(self) -> None:
         from carpal_denoise.evaluation.noise import NOISE_MODELS
-        from carpal_denoise.mesh.io import read_mesh
 
         if not self.meshes:
             raise MeshError("no mesh given")
@@ -132,11 +135,22 @@ class BenchConfig:
                 raise MeshError(f"the tuning seed {self.tune_seed} is one of the evaluation seeds")
         if self.tune and self.tune_budget < 1:
             raise MeshError("the tuning budget must be at least 1 evaluation")
-        refs = []
+
+    def _read(self) -> tuple[list[MeshRef], list[tuple[np.ndarray, np.ndarray]]]:
+        """:meth:`validate`, keeping the meshes read: the only read of each file."""
+        from carpal_denoise.mesh.io import read_mesh
+
+        self._check()
+        refs, arrays = [], []
         for path in self.meshes:
-            read_mesh(path)  # a bad file fails here, before any worker starts
+            arrays.append(read_mesh(path))  # a bad file fails here, before any worker starts
             refs.append(MeshRef.of(path))
-        return refs
+        names = [r.model for r in refs]
+        for name in names:
+            if names.count(name) > 1:
+                raise MeshError(f"two meshes are named {name!r}: rows are told apart by the file "
+                                "name, so rename one")
+        return refs, arrays
 
 
 @dataclass
@@ -156,6 +170,7 @@ class BenchResult:
     records: list[Record]
     tuned: list[dict] = field(default_factory=list)  # {"model","sha256","noise_level",...}
     seconds: float = 0.0
+    resumed: int = 0  # rows taken from the CSV of an earlier, interrupted run
 
     @property
     def rows(self) -> list[dict]:
@@ -167,9 +182,30 @@ class BenchResult:
 
 
 # ---------------------------------------------------------------- workers
-@lru_cache(maxsize=4)
-def _case(path: str, level: float | None, noise_model: str, seed: int | None) -> Case:
-    return load_case(path, noise=level, noise_model=noise_model, seed=0 if seed is None else seed)
+@dataclass(frozen=True)
+class MeshData:
+    """A clean mesh (or scan) as the workers receive it: read once by the client and sent
+    to the workers once, so no worker needs the file or a shared filesystem."""
+
+    model: str
+    sha256: str
+    V: np.ndarray
+    F: np.ndarray
+
+
+_CASES: dict[tuple, Case] = {}  # per process: the last few cases built
+
+
+def _case(mesh: MeshData, level: float | None, noise_model: str, seed: int | None) -> Case:
+    key = (mesh.sha256, mesh.model, level, noise_model, seed)
+    case = _CASES.get(key)
+    if case is None:
+        while len(_CASES) >= 4:
+            _CASES.pop(next(iter(_CASES)))
+        case = make_case(mesh.V, mesh.F, model=mesh.model, noise=level, noise_model=noise_model,
+                         seed=0 if seed is None else seed)
+        _CASES[key] = case
+    return case
 
 
 def input_displacement(case: Case, U: np.ndarray) -> dict:
@@ -227,13 +263,17 @@ def _warm_up(name: str) -> None:
         pass
 
 
-def _eval_job(job: dict) -> Record:
+def _job_case(job: dict, mesh: MeshData) -> Case:
+    if job["scan"]:
+        case = _case(mesh, None, job["noise_model"], None)
+        return Case(case.model, case.F, case.noisy, None, None, None, None, case.topology)
+    return _case(mesh, job["level"], job["noise_model"], job["seed"])
+
+
+def _eval_job(job: dict, mesh: MeshData) -> Record:
     """Worker: one method on one case; exceptions of the method become a failure row."""
     _warm_up(job["name"])
-    seed = None if job["scan"] else job["seed"]
-    case = _case(job["path"], job["level"], job["noise_model"], seed)
-    if job["scan"]:
-        case = Case(case.model, case.F, case.noisy, None, None, None, None, case.topology)
+    case = _job_case(job, mesh)
     spec = MethodSpec(job["name"], job["preset"], job["params"], job["label"])
     if job.get("error"):
         return Record(_failure_row(case, spec, job["error"], 0.0), job["error"])
@@ -251,9 +291,9 @@ def _eval_job(job: dict) -> Record:
     return Record(row, None, disp)
 
 
-def _tune_job(job: dict) -> dict:
+def _tune_job(job: dict, mesh: MeshData) -> dict:
     """Worker: tune one method on one (mesh, level); the result as JSON or an error."""
-    case = _case(job["path"], job["level"], job["noise_model"], 0)
+    case = _case(mesh, job["level"], job["noise_model"], 0)
     try:
         res = tune(job["name"], case, preset=job["preset"], budget=job["budget"],
                    seed=job["tune_seed"])
@@ -262,38 +302,53 @@ def _tune_job(job: dict) -> dict:
     return {"result": res.to_json()}
 
 
-def _one_product_thread() -> None:
-    """Bench worker set-up: the workers already fill the cores, so no split products
-    (unless ``CARPAL_DENOISE_THREADS`` says otherwise)."""
-    from carpal_denoise.runtime import THREADS_ENV
-
-    os.environ.setdefault(THREADS_ENV, "1")
-
-
-class _Inline:
-    """Executor running each job at submit time (``jobs=1``: no processes)."""
-
-    def submit(self, fn, *args):
-        fut: cf.Future = cf.Future()
-        try:
-            fut.set_result(fn(*args))
-        except BaseException as exc:  # re-raised by result()
-            fut.set_exception(exc)
-        return fut
-
-    def shutdown(self, wait=True, cancel_futures=False):
-        pass
-
-
 # ------------------------------------------------------------------- run
 def _tuned_key(model: str, sha: str, level: float | None, spec: MethodSpec) -> tuple:
     return (model, sha, None if level is None else float(level), spec.name, spec.preset)
+
+
+def _tuned_label(spec: MethodSpec) -> str:
+    return "tuned" if spec.preset == "default" else f"{spec.preset}+tuned"
+
+
+def _row_error(row: dict) -> str | None:
+    try:
+        params = json.loads(row["params"])
+    except (TypeError, ValueError):
+        return None
+    return params.get("_error") if isinstance(params, dict) else None
+
+
+class _Order:
+    """The fixed row order (mesh, level, method, tuned, seed); rows of other benchmarks
+    (from a resumed CSV) follow in file order."""
+
+    def __init__(self, refs, levels, seeds, methods):
+        self.mesh = {r.model: i for i, r in enumerate(refs)}
+        self.level = {lvl: i for i, lvl in enumerate(levels)}
+        self.seed = {s: i for i, s in enumerate(seeds)}
+        self.spec = {}
+        for i, s in enumerate(methods):
+            self.spec.setdefault((s.name, s.row_preset), (i, 0))
+            self.spec.setdefault((s.name, _tuned_label(s)), (i, 1))
+
+    def __call__(self, rec: Record) -> tuple:
+        r, far = rec.row, 1 << 30
+        level = None if r["noise_level"] == "" else float(r["noise_level"])
+        si, tuned = self.spec.get((r["method"], r["preset"]), (far, 0))
+        return (self.mesh.get(r["model"], far), self.level.get(level, far), si, tuned,
+                self.seed.get(None if r["seed"] == "" else r["seed"], far))
 
 
 def run_bench(
     config: BenchConfig,
     *,
     jobs: int | None = 1,
+    scheduler: str | None = None,
+    scheduler_file: str | None = None,
+    csv: str | os.PathLike | None = None,
+    resume: bool = False,
+    protect: Sequence = (),
     progress: bool | None = None,
     log: Callable[[str], None] | None = None,
 ) -> BenchResult:
@@ -303,127 +358,224 @@ def run_bench(
     ----------
     config : BenchConfig
     jobs : int, optional
-        Worker processes (``None``: one per CPU).  ``1`` runs everything in this process.
+        ``1`` runs everything in this process; more starts a Dask ``LocalCluster`` of
+        ``jobs`` single-threaded worker processes (``None``: one per CPU).
+    scheduler, scheduler_file : str, optional
+        Run on an existing Dask cluster instead: the scheduler's address
+        (``tcp://HOST:PORT``) or the file ``dask scheduler --scheduler-file`` wrote.
+    csv : path, optional
+        Append every row to this CSV as soon as its run finishes (see
+        :class:`carpal_denoise.experiments.executor.RowLog`); at the end it is rewritten
+        in the fixed row order.
+    resume : bool
+        Keep the rows already in ``csv`` and run only the missing ones.
+    protect : sequence of path
+        Files the CSV must not overwrite (the inputs).
     progress : bool, optional
         tqdm bar on stderr; ``None``: only when stderr is a terminal.
     log : callable, optional
-        Receives one-line notes (tuning results, failures).
+        Receives one-line notes (cluster, tuning results, failures).
 
     Returns
     -------
     BenchResult
+        Every row of the CSV (resumed ones included), in the fixed order.
+
+    Raises
+    ------
+    ClusterError
+        The Dask scheduler cannot be reached or was lost; the rows finished so far are
+        in ``csv``.
     """
     t_start = time.perf_counter()
-    refs = config.validate()
+    refs, arrays = config._read()
+    if resume and csv is None:
+        raise MeshError("--resume needs --csv (the rows to resume from)")
+    if resume and config.scan:
+        raise MeshError("--resume does not work with --scan: the displacement from the input "
+                        "is not in the CSV")
     levels, seeds = config.level_list, ([None] if config.scan else config.seed_list)
     jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
     say = log or (lambda _msg: None)
+    nmodel = "" if config.scan else config.noise_model
+    meshes = [MeshData(ref.model, ref.sha256, V, F) for ref, (V, F) in zip(refs, arrays, strict=True)]
     reuse = {}
     for t in config.tuned:
         key = (t["model"], t["sha256"], None if t.get("noise_level") is None
                else float(t["noise_level"]), t["method"], t.get("preset", "default"))
         reuse[key] = t
+
+    rowlog = None
+    previous: list[Record] = []
+    done: set[tuple] = set()
+    done_tuned: dict[tuple, list[dict]] = {}  # (sha, noise, level, method, label) -> rows
+    if csv is not None:
+        rowlog = RowLog(csv, {r.model: {"sha256": r.sha256, "path": r.path} for r in refs},
+                        resume=resume, protect=protect)
+        if rowlog.dropped_partial:
+            say(f"{csv}: dropped a partial last line (cut by an interruption)")
+        for row in rowlog.previous:
+            sha = rowlog.sha256_of(row["model"])
+            previous.append(Record(row, _row_error(row)))
+            done.add(row_key(row, sha))
+            lvl = None if row["noise_level"] == "" else float(row["noise_level"])
+            done_tuned.setdefault((sha, row["noise_model"], lvl, row["method"], row["preset"]),
+                                  []).append(row)
+        if previous:
+            say(f"{csv}: {len(previous)} rows already there; their runs are skipped")
     base = {"noise_model": config.noise_model, "scan": config.scan}
 
-    def eval_job(mi, level, seed, spec, error=None):
-        return {**base, "path": refs[mi].path, "level": level, "seed": seed, "name": spec.name,
-                "preset": spec.preset, "params": dict(spec.params), "label": spec.label,
-                "error": error}
+    def eval_job(level, seed, spec, error=None):
+        return {**base, "level": level, "seed": seed, "name": spec.name, "preset": spec.preset,
+                "params": dict(spec.params), "label": spec.label, "error": error}
 
-    # jobs: (order key, kind, payload)
-    tune_jobs, eval_jobs = [], []
+    def todo(mi, level, spec, params=None) -> list:
+        """Seeds of (mesh, level, spec) whose run is not in the CSV yet."""
+        if params is None:  # tuned rows: their values are found by tuning, not given
+            rows = done_tuned.get((refs[mi].sha256, nmodel, level, spec.name, spec.row_preset), [])
+            have = {None if r["seed"] == "" else r["seed"] for r in rows}
+            return [s for s in seeds if s not in have]
+        return [s for s in seeds if run_key(refs[mi].sha256, nmodel, level, s, spec.name,
+                                            spec.row_preset, params) not in done]
+
+    tune_jobs, eval_jobs = [], []  # (context, job)
     tuned_out: list[dict] = []
-    pending_tuned: dict[tuple, tuple] = {}
     for mi, ref in enumerate(refs):
-        for li, level in enumerate(levels):
-            for si, spec in enumerate(config.methods):
-                for ki, seed in enumerate(seeds):
-                    eval_jobs.append(((mi, li, ki, si, 0), eval_job(mi, level, seed, spec)))
+        for level in levels:
+            for spec in config.methods:
+                for seed in todo(mi, level, spec, spec.resolve()):
+                    eval_jobs.append((mi, eval_job(level, seed, spec)))
                 if not config.tune or not search_space(get_method(spec.name)):
                     continue
                 key = _tuned_key(ref.model, ref.sha256, level, spec)
-                ctx = (mi, li, si, level, spec)
-                if key in reuse:
-                    t = reuse[key]
-                    tuned_out.append(dict(t, reused=True))
-                    tspec = MethodSpec(spec.name, spec.preset, dict(t["params"]),
-                                       "tuned" if spec.preset == "default" else f"{spec.preset}+tuned")
-                    for ki, seed in enumerate(seeds):
-                        eval_jobs.append(((mi, li, ki, si, 1), eval_job(mi, level, seed, tspec)))
-                    say(f"{ref.model} noise {level}: {spec.name} uses the session's tuned values")
-                else:
-                    pending_tuned[key] = ctx
-                    tune_jobs.append((key, {**base, "path": ref.path, "level": level,
-                                            "name": spec.name, "preset": spec.preset,
-                                            "budget": config.tune_budget,
-                                            "tune_seed": config.tune_seed}))
-    total = len(tune_jobs) * (1 + len(seeds)) + len(eval_jobs)
+                label = _tuned_label(spec)
+                missing = todo(mi, level, MethodSpec(spec.name, spec.preset, {}, label))
+                from_csv = [r for r in done_tuned.get((ref.sha256, nmodel, level, spec.name, label), [])
+                            if _row_error(r) is None]
+                if key in reuse or from_csv:
+                    if key in reuse:
+                        t = dict(reuse[key], reused=True)
+                        say(f"{ref.model} noise {level}: {spec.name} uses the session's tuned values")
+                    else:
+                        params = {k: v for k, v in json.loads(from_csv[0]["params"]).items()}
+                        t = {"model": ref.model, "sha256": ref.sha256, "noise_level": level,
+                             "method": spec.name, "preset": spec.preset, "params": params,
+                             "reused": True, "source": str(csv)}
+                        say(f"{ref.model} noise {level}: {spec.name} uses the tuned values in {csv}")
+                    tuned_out.append(t)
+                    tspec = MethodSpec(spec.name, spec.preset, dict(t["params"]), label)
+                    for seed in missing:
+                        eval_jobs.append((mi, eval_job(level, seed, tspec)))
+                elif missing:
+                    tune_jobs.append(((mi, level, spec, missing),
+                                      {**base, "level": level, "name": spec.name, "preset": spec.preset,
+                                       "budget": config.tune_budget, "tune_seed": config.tune_seed}))
+    total = sum(1 + len(ctx[3]) for ctx, _ in tune_jobs) + len(eval_jobs)
     bar = None
     if progress or (progress is None and sys.stderr.isatty()):
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc="bench", unit="run", file=sys.stderr, leave=False)
-    if jobs == 1:
-        pool = _Inline()
-    else:
-        pool = cf.ProcessPoolExecutor(max_workers=jobs,
-                                      mp_context=multiprocessing.get_context("spawn"),
-                                      initializer=_one_product_thread)
-    records: dict[tuple, Record] = {}
-    futures: dict[cf.Future, tuple] = {}
+    records: list[Record] = []
+    failed = 0
+
+    def finished(rec: Record) -> None:
+        nonlocal failed
+        records.append(rec)
+        if rowlog is not None:
+            rowlog.append(rec.row)
+        if rec.error:
+            failed += 1
+            r = rec.row
+            say(f"failed: {r['model']} noise {r['noise_level']} seed {r['seed']} "
+                f"{r['method']}/{r['preset']}: {rec.error}")
+
+    def tuned(mi, level, spec, out: dict) -> tuple[MethodSpec, str | None]:
+        ref = refs[mi]
+        if "error" in out:
+            err = out["error"]
+            say(f"{ref.model} noise {level}: {spec.name}: {err}")
+            tuned_out.append({"model": ref.model, "sha256": ref.sha256, "noise_level": level,
+                              "method": spec.name, "preset": spec.preset, "params": {}, "error": err})
+            return MethodSpec(spec.name, spec.preset, {}, _tuned_label(spec)), err
+        res = TuneResult.from_json(out["result"])
+        say(f"{ref.model} noise {level}: {res.describe()}")
+        tuned_out.append({"model": ref.model, "sha256": ref.sha256, "noise_level": level,
+                          "method": spec.name, "preset": spec.preset, "params": res.params,
+                          "changed": res.changed, "tuning_Ef": [res.baseline, res.best],
+                          "evaluations": res.evaluations, "budget": res.budget,
+                          "stopped": res.stopped, "seed": res.seed, "seconds": res.seconds})
+        return res.spec(), None
+
+    runner = None
     try:
-        for key, job in tune_jobs:
-            futures[pool.submit(_tune_job, job)] = ("tune", key)
-        for order, job in eval_jobs:
-            futures[pool.submit(_eval_job, job)] = ("eval", order)
-        while futures:
-            done, _ = cf.wait(list(futures), return_when=cf.FIRST_COMPLETED)
-            for fut in done:
-                kind, key = futures.pop(fut)
+        if total:
+            runner = open_runner(jobs=jobs, scheduler=scheduler, scheduler_file=scheduler_file)
+            if runner.address is not None:
+                say(f"Dask scheduler {runner.address} with {runner.workers} workers")
+            if runner.dashboard:
+                say(f"Dask dashboard: {runner.dashboard}")
+        handles: dict[int, object] = {}
+        futures: dict = {}
+
+        def submit(fn, job, mi, what) -> None:
+            if mi not in handles:
+                handles[mi] = runner.put(meshes[mi])  # once per mesh
+            fut = runner.submit(fn, job, handles[mi])
+            futures[fut] = what
+            runner.add(fut)
+
+        for ctx, job in tune_jobs:
+            submit(_tune_job, job, ctx[0], ("tune", ctx, job))
+        for mi, job in eval_jobs:
+            submit(_eval_job, job, mi, ("eval", mi, job))
+        for fut in runner.completed() if futures else ():
+            kind, ctx, job = futures.pop(fut)
+            try:
                 out = fut.result()
-                if bar is not None:
-                    bar.update(1)
+            except Exception as exc:
+                if runner.lost(exc):
+                    where = "" if rowlog is None else f"; {rowlog.written} new rows are in {csv}"
+                    raise ClusterError(f"lost the Dask scheduler at {runner.address}{where}") from None
+                msg = runner.failure(exc)
                 if kind == "eval":
-                    records[key] = out
-                    if out.error:
-                        r = out.row
-                        say(f"failed: {r['model']} noise {r['noise_level']} seed {r['seed']} "
-                            f"{r['method']}/{r['preset']}: {out.error}")
-                    continue
-                mi, li, si, level, spec = pending_tuned[key]
-                label = "tuned" if spec.preset == "default" else f"{spec.preset}+tuned"
-                if "error" in out:
-                    err = out["error"]
-                    tspec = MethodSpec(spec.name, spec.preset, {}, label)
-                    say(f"{refs[mi].model} noise {level}: {spec.name}: {err}")
-                    tuned_out.append({"model": refs[mi].model, "sha256": refs[mi].sha256,
-                                      "noise_level": level, "method": spec.name,
-                                      "preset": spec.preset, "params": {}, "error": err})
+                    m = meshes[ctx]
+                    stub = Case(m.model, m.F, m.V, None, None if config.scan else config.noise_model,
+                                job["level"], job["seed"], None)
+                    spec = MethodSpec(job["name"], job["preset"], job["params"], job["label"])
+                    out = Record(_failure_row(stub, spec, msg, 0.0), msg)
                 else:
-                    res = TuneResult.from_json(out["result"])
-                    tspec = res.spec()
-                    say(f"{refs[mi].model} noise {level}: {res.describe()}")
-                    tuned_out.append({"model": refs[mi].model, "sha256": refs[mi].sha256,
-                                      "noise_level": level, "method": spec.name,
-                                      "preset": spec.preset, "params": res.params,
-                                      "changed": res.changed, "tuning_Ef": [res.baseline, res.best],
-                                      "evaluations": res.evaluations, "budget": res.budget,
-                                      "stopped": res.stopped, "seed": res.seed,
-                                      "seconds": res.seconds})
-                    err = None
-                for ki, seed in enumerate(seeds):
-                    job = eval_job(mi, level, seed, tspec, error=err)
-                    futures[pool.submit(_eval_job, job)] = ("eval", (mi, li, ki, si, 1))
+                    out = {"error": f"tuning failed: {msg}"}
+            if bar is not None:
+                bar.update(1)
+            if kind == "eval":
+                finished(out)
+            else:
+                mi, level, spec, missing = ctx
+                tspec, err = tuned(mi, level, spec, out)
+                for seed in missing:
+                    submit(_eval_job, eval_job(level, seed, tspec, error=err), mi,
+                           ("eval", mi, eval_job(level, seed, tspec, error=err)))
+            if bar is not None:
+                bar.set_postfix_str(f"{failed} failed", refresh=False)
+            if not futures:
+                break
     except BaseException:
-        pool.shutdown(wait=False, cancel_futures=True)
+        if runner is not None:
+            runner.cancel()
         raise
     finally:
         if bar is not None:
             bar.close()
-    pool.shutdown(wait=True)
-    ordered = [records[k] for k in sorted(records, key=lambda k: (k[0], k[1], k[3], k[4], k[2]))]
+        if runner is not None:
+            runner.close()
+        if rowlog is not None:
+            rowlog.close()
+    ordered = sorted(previous + records, key=_Order(refs, levels, seeds, config.methods))
+    if rowlog is not None:
+        rowlog.finish([r.row for r in ordered])
     tuned_out.sort(key=lambda t: (t["model"], t["noise_level"] or 0.0, t["method"], t["preset"]))
-    return BenchResult(config, ordered, tuned_out, time.perf_counter() - t_start)
+    return BenchResult(config, ordered, tuned_out, time.perf_counter() - t_start, resumed=len(previous))
 
 
 # ------------------------------------------------------------- sessions

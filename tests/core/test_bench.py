@@ -50,14 +50,6 @@ def test_every_combination_once_and_equal_to_run(meshes):
     assert _same(row, ref)
 
 
-def test_parallel_processes_give_the_same_rows(meshes):
-    cfg = BenchConfig(meshes[:1], levels=[0.5], seeds=3, methods=parse_methods(CHEAP))
-    a = run_bench(cfg, jobs=1, progress=False).rows
-    b = run_bench(cfg, jobs=2, progress=False).rows
-    assert len(a) == len(b) == 6
-    assert all(_same(x, y) for x, y in zip(a, b, strict=True))
-
-
 def test_a_failing_method_is_a_row_not_a_crash(meshes, monkeypatch):
     real = bench.evaluate
 

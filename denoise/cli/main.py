@@ -213,9 +213,15 @@ def _cmd_bench(args) -> int:
 
     if args.resume and not args.csv:
         raise UsageError("--resume needs --csv (the file to resume)")
-    result = run_bench(cfg, jobs=args.jobs, scheduler=args.scheduler, scheduler_file=args.scheduler_file,
-                       csv=args.csv, resume=args.resume, protect=inputs,
-                       progress=False if args.quiet else None, log=note)
+    try:
+        result = run_bench(cfg, jobs=args.jobs, scheduler=args.scheduler,
+                           scheduler_file=args.scheduler_file, csv=args.csv, resume=args.resume,
+                           protect=inputs, progress=False if args.quiet else None, log=note)
+    except KeyboardInterrupt:
+        if args.csv:
+            print(f"note: the finished rows are in {args.csv}; add --resume to run only the rest",
+                  file=sys.stderr)
+        raise
     text = summary_markdown(result)
     if args.summary:
         from carpal_denoise.mesh.io import atomic_write

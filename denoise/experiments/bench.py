@@ -472,10 +472,6 @@ def run_bench(
                                        "budget": config.tune_budget, "tune_seed": config.tune_seed}))
     total = sum(1 + len(ctx[3]) for ctx, _ in tune_jobs) + len(eval_jobs)
     bar = None
-    if progress or (progress is None and sys.stderr.isatty()):
-        from tqdm import tqdm
-
-        bar = tqdm(total=total, desc="bench", unit="run", file=sys.stderr, leave=False)
     records: list[Record] = []
     failed = 0
 
@@ -515,6 +511,11 @@ def run_bench(
                 say(f"Dask scheduler {runner.address} with {runner.workers} workers")
             if runner.dashboard:
                 say(f"Dask dashboard: {runner.dashboard}")
+        if total and (progress or (progress is None and sys.stderr.isatty())):
+            from tqdm import tqdm
+
+            bar = tqdm(total=total, desc="bench", unit="run", file=sys.stderr, leave=False)
+            bar.set_postfix_str("0 failed", refresh=False)
         handles: dict[int, object] = {}
         futures: dict = {}
 

@@ -153,6 +153,9 @@ class DaskRunner:
             # every current and future worker: one product thread; a worker that cannot
             # import this package fails here, not on every run
             client.register_plugin(_threads_plugin(), name="carpal-denoise-threads")
+            if cluster is not None:
+                # Ctrl+C reaches the local workers too: the client alone handles it
+                client.register_plugin(_no_sigint_plugin(), name="carpal-denoise-no-sigint")
         except Exception as exc:
             raise ClusterError(f"the Dask workers cannot set up carpal-denoise "
                                f"({type(exc).__name__}: {exc})".splitlines()[0]) from None
@@ -246,6 +249,21 @@ def _threads_plugin():
             _set_worker_threads()
 
     return ThreadsPlugin()
+
+
+def _no_sigint_plugin():
+    """A worker plugin making a local worker process ignore SIGINT (a terminal's Ctrl+C):
+    the client cancels the runs and closes the cluster, without a traceback per worker."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class NoSigint(WorkerPlugin):
+        def setup(self, worker) -> None:
+            import signal
+
+            with contextlib.suppress(ValueError):  # not the main thread: nothing to do
+                signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    return NoSigint()
 
 
 def _quiet_dask() -> None:

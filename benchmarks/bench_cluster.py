@@ -82,6 +82,12 @@ def throughput(args) -> None:
               f"{base / med:.2f}x |")
 
 
+def _sample(proc, peak: list, stop: threading.Event) -> None:
+    while not stop.is_set():
+        peak[0] = max(peak[0], proc.memory_info().rss)
+        time.sleep(0.1)
+
+
 def memory(args) -> None:
     import psutil
     from distributed import Client, LocalCluster
@@ -103,13 +109,8 @@ def memory(args) -> None:
         for method in args.memory_methods.split(","):
             peak, stop = [0], threading.Event()
 
-            def sample():
-                while not stop.is_set():
-                    peak[0] = max(peak[0], proc.memory_info().rss)
-                    time.sleep(0.1)
-
             before = proc.memory_info().rss
-            t = threading.Thread(target=sample, daemon=True)
+            t = threading.Thread(target=_sample, args=(proc, peak, stop), daemon=True)
             t.start()
             cfg = BenchConfig([str(args.large)], levels=[0.5], seeds=1, methods=parse_methods(method))
             res = run_bench(cfg, scheduler=cluster.scheduler_address, progress=False)

@@ -171,6 +171,10 @@ def test_cli_bench_session_reproduces(tmp_path, meshes):
     (["bench", "{mesh}", "--summary", "{tmp}/x.pdf"], "unsupported output"),
     (["bench", "{tmp}/missing.ply"], "no such file"),
     (["bench", "{mesh}", "--noise", "-1"], "noise level"),
+    (["bench", "{mesh}", "--resume"], "--resume needs --csv"),
+    (["bench", "{mesh}", "--scheduler-file", "{tmp}/none.json"], "no such scheduler file"),
+    (["bench", "{mesh}", "--jobs", "2", "--scheduler", "tcp://127.0.0.1:1"], "not allowed with"),
+    (["bench", "{mesh}", "{tmp}/ball.ply"], "two meshes are named 'ball'"),
 ])
 def test_cli_bench_bad_input_exits_2(tmp_path, meshes, args, needle):
     r = run_cli(*[a.format(mesh=meshes[0], tmp=tmp_path) for a in args])

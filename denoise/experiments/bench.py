@@ -193,14 +193,14 @@ class MeshData:
     F: np.ndarray
 
 
-_CASES: dict[tuple, Case] = {}  # per process: the last few cases built
+_CASES: dict[tuple, Case] = {}  # per process: the last two cases built (runs come seed-major)
 
 
 def _case(mesh: MeshData, level: float | None, noise_model: str, seed: int | None) -> Case:
     key = (mesh.sha256, mesh.model, level, noise_model, seed)
     case = _CASES.get(key)
     if case is None:
-        while len(_CASES) >= 4:
+        while len(_CASES) >= 2:
             _CASES.pop(next(iter(_CASES)))
         case = make_case(mesh.V, mesh.F, model=mesh.model, noise=level, noise_model=noise_model,
                          seed=0 if seed is None else seed)
@@ -470,6 +470,10 @@ def run_bench(
                     tune_jobs.append(((mi, level, spec, missing),
                                       {**base, "level": level, "name": spec.name, "preset": spec.preset,
                                        "budget": config.tune_budget, "tune_seed": config.tune_seed}))
+    # submitted case by case (every method on one noisy mesh, then the next seed), so a
+    # worker builds each case once and holds few of them
+    level_ix, seed_ix = {lvl: i for i, lvl in enumerate(levels)}, {s: i for i, s in enumerate(seeds)}
+    eval_jobs.sort(key=lambda e: (e[0], level_ix[e[1]["level"]], seed_ix[e[1]["seed"]]))
     total = sum(1 + len(ctx[3]) for ctx, _ in tune_jobs) + len(eval_jobs)
     bar = None
     records: list[Record] = []

@@ -194,7 +194,7 @@ def _bench_until(args, out, rows, tmp_path):
 
 
 SEEDS = 8
-SWEEP = ["--noise", "0.5", "--seeds", str(SEEDS), "--methods", CHEAP]  # 8 quick runs, 8 of ~0.5 s
+SWEEP = ["--noise", "0.5", "--seeds", str(SEEDS), "--methods", CHEAP]  # 8 quick runs, 8 of ~0.5 s, seed by seed
 
 
 @pytest.fixture
@@ -207,7 +207,7 @@ def big(tmp_path):
 def test_a_killed_worker_s_runs_are_redone_and_every_row_appears_once(tmp_path, big, cluster):
     out = tmp_path / "runs.csv"
     p = _bench_until(["bench", big, *SWEEP, "--scheduler-file", cluster.file, "--csv", out, "--quiet"],
-                     out, SEEDS + 1, tmp_path)
+                     out, 3, tmp_path)
     try:
         assert p.poll() is None, (tmp_path / "bench.err").read_text()
         before = len(read_rows(out))
@@ -231,7 +231,7 @@ def test_a_killed_worker_s_runs_are_redone_and_every_row_appears_once(tmp_path, 
 def test_losing_the_scheduler_is_one_error_line_and_the_rows_stay_for_resume(tmp_path, big, cluster):
     out = tmp_path / "runs.csv"
     p = _bench_until(["bench", big, *SWEEP, "--scheduler-file", cluster.file, "--csv", out, "--quiet"],
-                     out, SEEDS + 1, tmp_path)
+                     out, 3, tmp_path)
     try:
         assert p.poll() is None, (tmp_path / "bench.err").read_text()
         os.kill(cluster.scheduler.pid, signal.SIGKILL)
@@ -243,7 +243,7 @@ def test_losing_the_scheduler_is_one_error_line_and_the_rows_stay_for_resume(tmp
     lines = (tmp_path / "bench.err").read_text().strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("error: lost the Dask scheduler"), lines
     kept = read_rows(out)  # a valid CSV of whole rows
-    assert SEEDS + 1 <= len(kept) < 2 * SEEDS
+    assert 3 <= len(kept) < 2 * SEEDS
     r = subprocess.run(cli("bench", big, *SWEEP, "--jobs", "1", "--csv", out, "--resume"),
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

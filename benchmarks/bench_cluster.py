@@ -32,16 +32,18 @@ def load() -> str:
     return " ".join(Path("/proc/loadavg").read_text().split()[:3])
 
 
-def sweep(meshes, methods, seeds, **where) -> tuple[float, int]:
+def sweep(meshes, methods, seeds, **where) -> tuple[float, int, float]:
     from carpal_denoise.experiments.bench import BenchConfig, run_bench
     from carpal_denoise.experiments.session import parse_methods
+    from carpal_denoise.runtime import limit_blas_threads
 
+    limit_blas_threads()  # as the CLI does
     cfg = BenchConfig([str(m) for m in meshes], levels=[0.5], seeds=seeds, methods=parse_methods(methods))
     t0 = time.perf_counter()
     res = run_bench(cfg, progress=False, **where)
     wall = time.perf_counter() - t0
     assert not res.failures, res.failures[0].error
-    return wall, len(res.rows)
+    return wall, len(res.rows), sum(r["seconds"] for r in res.rows)
 
 
 def throughput(args) -> None:
@@ -59,14 +61,16 @@ def throughput(args) -> None:
         for where in modes.values():  # warm-up: imports and first runs of every method
             sweep(meshes[:1], args.methods, 1, **where)
         times = {m: [] for m in modes}
+        method_s = {m: [] for m in modes}
         loads = {m: [] for m in modes}
         names = list(modes)
         for r in range(args.rounds):
             order = names[r % 3:] + names[:r % 3]
             for m in order:
                 before = load()
-                wall, n = sweep(meshes, args.methods, args.seeds, **modes[m])
+                wall, n, busy = sweep(meshes, args.methods, args.seeds, **modes[m])
                 times[m].append(wall)
+                method_s[m].append(busy / n)
                 loads[m].append(f"{before} -> {load()}")
                 print(f"round {r} {m}: {n} runs in {wall:.1f} s (load {loads[m][-1]})", flush=True)
     finally:
@@ -74,12 +78,13 @@ def throughput(args) -> None:
             c.close()
     base = statistics.median(times["Dask, 1 worker"])
     print(f"\nsweep: {len(meshes)} bones x 1 level x {args.seeds} seeds x {args.methods} = {n} runs\n")
-    print("| where | runs | wall s (median) | min–max | runs / s | vs 1 worker |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| where | runs | wall s (median) | min–max | runs / s | vs 1 worker | method s per run "
+          "(median) |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
     for m in names:
         med = statistics.median(times[m])
         print(f"| {m} | {n} | {med:.1f} | {min(times[m]):.1f}–{max(times[m]):.1f} | {n / med:.2f} | "
-              f"{base / med:.2f}x |")
+              f"{base / med:.2f}x | {statistics.median(method_s[m]):.2f} |")
 
 
 def _sample(proc, peak: list, stop: threading.Event) -> None:
@@ -127,9 +132,9 @@ def memory(args) -> None:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--bones", default="right_lunate.ply,right_scaphoid.ply")
-    p.add_argument("--methods", default="none,ours,laplacian,taubin")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--bones", default="ControlSample1_R_Lunate.ply")
+    p.add_argument("--methods", default="ours")
+    p.add_argument("--seeds", type=int, default=6)
     p.add_argument("--skip-throughput", action="store_true")
     p.add_argument("--skip-memory", action="store_true")
     p.add_argument("--large", default=str(DATA / "large" / "MC3_loop2_618k.ply"))

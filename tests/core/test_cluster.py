@@ -127,6 +127,26 @@ def test_resume_with_tuning_reuses_the_tuned_values_in_the_csv(tmp_path, mesh):
     assert without_seconds(read_rows(out)) == without_seconds(rows) and len(res.rows) == 4
 
 
+def test_a_run_that_raises_on_a_dask_worker_is_an_error_row(tmp_path, mesh, monkeypatch):
+    from distributed import LocalCluster
+
+    real = bench.evaluate
+
+    def flaky(case, method, **kw):
+        if method == "ours" and case.seed == 1:
+            raise RuntimeError("solver exploded")
+        return real(case, method, **kw)
+
+    monkeypatch.setattr(bench, "evaluate", flaky)  # the workers are threads of this process
+    cfg = BenchConfig([mesh], levels=[0.5], seeds=2, methods=parse_methods(CHEAP))
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address="127.0.0.1:0") as c:
+        res = run_bench(cfg, scheduler=c.scheduler_address, csv=tmp_path / "r.csv", progress=False)
+    assert len(res.rows) == 4 and len(res.failures) == 1
+    (bad,) = [r for r in read_rows(tmp_path / "r.csv") if r["Ef"] == ""]
+    assert bad["seed"] == "1" and "solver exploded" in json.loads(bad["params"])["_error"]
+
+
 # ------------------------------------------------------------ a real cluster
 def _wait(pred, timeout, what):
     end = time.monotonic() + timeout
@@ -194,7 +214,7 @@ def _bench_until(args, out, rows, tmp_path):
 
 
 SEEDS = 8
-SWEEP = ["--noise", "0.5", "--seeds", str(SEEDS), "--methods", CHEAP]  # 8 quick runs, 8 of ~0.5 s, seed by seed
+SWEEP = ["--noise", "0.5", "--seeds", str(SEEDS), "--methods", CHEAP]  # 8 quick runs, 8 of ~0.5 s
 
 
 @pytest.fixture

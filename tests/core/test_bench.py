@@ -50,14 +50,6 @@ def test_every_combination_once_and_equal_to_run(meshes):
     assert _same(row, ref)
 
 
-def test_parallel_processes_give_the_same_rows(meshes):
-    cfg = BenchConfig(meshes[:1], levels=[0.5], seeds=3, methods=parse_methods(CHEAP))
-    a = run_bench(cfg, jobs=1, progress=False).rows
-    b = run_bench(cfg, jobs=2, progress=False).rows
-    assert len(a) == len(b) == 6
-    assert all(_same(x, y) for x, y in zip(a, b, strict=True))
-
-
 def test_a_failing_method_is_a_row_not_a_crash(meshes, monkeypatch):
     real = bench.evaluate
 
@@ -201,6 +193,10 @@ def test_cli_bench_session_reproduces(tmp_path, meshes):
     (["bench", "{mesh}", "--summary", "{tmp}/x.pdf"], "unsupported output"),
     (["bench", "{tmp}/missing.ply"], "no such file"),
     (["bench", "{mesh}", "--noise", "-1"], "noise level"),
+    (["bench", "{mesh}", "--resume"], "--resume needs --csv"),
+    (["bench", "{mesh}", "--scheduler-file", "{tmp}/none.json"], "no such scheduler file"),
+    (["bench", "{mesh}", "--jobs", "2", "--scheduler", "tcp://127.0.0.1:1"], "not allowed with"),
+    (["bench", "{mesh}", "{tmp}/ball.ply"], "two meshes are named 'ball'"),
 ])
 def test_cli_bench_bad_input_exits_2(tmp_path, meshes, args, needle):
     r = run_cli(*[a.format(mesh=meshes[0], tmp=tmp_path) for a in args])

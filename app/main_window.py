@@ -67,6 +67,9 @@ __all__ = ["MainWindow", "ViewerOptions"]
 DEBOUNCE_MS = 25
 #: Least interval between progress-bar updates.
 PROGRESS_MS = 100
+#: Least interval between two drawings of a running method's intermediate estimate
+#: (``Progress.estimate``); the newest one waits at most this long.
+ESTIMATE_MS = 100
 RECENT_MAX = 8
 SCALES = (1, 2, 3, 4)
 #: Table columns shown for a real scan (no ground truth: the others would be n/a).
@@ -127,6 +130,7 @@ class MainWindow(QMainWindow):
     session_checked = Signal(int, list)
     mesh_loaded = Signal()
     slot_drawn = Signal(str)
+    estimate_drawn = Signal(str)  # a running slot's intermediate surface was drawn
     slot_finished = Signal(str)
     all_finished = Signal()
     error_shown = Signal(str)
@@ -198,6 +202,11 @@ class MainWindow(QMainWindow):
         self._progress_timer.setSingleShot(True)
         self._progress_timer.setInterval(PROGRESS_MS)
         self._progress_timer.timeout.connect(self._refresh_progress_bar)
+        self._estimates: dict[str, object] = {}  # slot key -> newest undrawn estimate
+        self._estimate_shown = 0.0  # time.perf_counter() of the last estimate drawn
+        self._estimate_timer = QTimer(self)
+        self._estimate_timer.setSingleShot(True)
+        self._estimate_timer.timeout.connect(self._draw_estimates)
         if start:
             QTimer.singleShot(0, lambda: self.open_mesh(self.options.mesh, scan=self.options.scan))
 
@@ -473,6 +482,12 @@ class MainWindow(QMainWindow):
             self._slot_drawn(key[5:], progress)
             return
         self._fractions[key] = float(progress.fraction)
+        estimate = getattr(progress, "estimate", None)
+        if estimate is not None and key.startswith("slot:"):
+            self._estimates[key[5:]] = estimate
+            if not self._estimate_timer.isActive():
+                wait = ESTIMATE_MS - 1000 * (time.perf_counter() - self._estimate_shown)
+                self._estimate_timer.start(max(0, int(wait)))
         if not self._progress_timer.isActive():
             # QProgressBar repaints synchronously on setValue: at most 10 updates a second
             self._progress_timer.start()
@@ -587,6 +602,22 @@ class MainWindow(QMainWindow):
         self._fractions[f"slot:{key}"] = 0.0
         self.runner.start(f"slot:{key}", slot_job, *slot_args(slot, st.case), priority=priority)
         self._update_progress()
+
+    def _draw_estimates(self) -> None:
+        """Draw the newest intermediate surface of every running slot (its views only)."""
+        pending, self._estimates = self._estimates, {}
+        if self.state.case is None or self._closing:
+            return
+        keys = [k for k, U in pending.items()
+                if self.runner.is_live(f"slot:{k}") and k not in self._drawn
+                and self.state.slot(k).enabled and len(U) == len(self.state.case.noisy)]
+        for k in keys:
+            self.grid.update_view(k, U=pending[k])
+        if keys:
+            self.grid.render(keys)
+            self._estimate_shown = time.perf_counter()
+            for k in keys:
+                self.estimate_drawn.emit(k)
 
     def _slot_drawn(self, key: str, res) -> None:
         """Show a finished run's surface before its metrics arrive."""
@@ -1106,6 +1137,7 @@ class MainWindow(QMainWindow):
         self._debounce.stop()
         self._render_timer.stop()
         self._progress_timer.stop()
+        self._estimate_timer.stop()
         try:
             self.runner.cancel_all()
             self.stop_figures()

@@ -168,11 +168,17 @@ class Param:
 
 @dataclass(frozen=True)
 class Progress:
-    """What a method's generator yields between steps."""
+    """What a method's generator yields between steps.
+
+    ``estimate`` (optional, ``None`` by default) is the method's current vertices,
+    shape ``(n, 3)`` in mesh order: a new array the consumer may keep and draw while
+    the run goes on (a method need not give one, nor give one at every yield).
+    """
 
     fraction: float
     message: str = ""
     iteration: int | None = None
+    estimate: np.ndarray | None = field(default=None, compare=False, repr=False)
 
 
 @dataclass

@@ -64,6 +64,8 @@ DEFAULT_BUDGET = 60
 #: Points of the first, coarse grid over each numeric range.
 GRID_POINTS = 5
 _SOLVER_SUFFIXES = ("_tol", "maxiter")
+#: Solver controls by name: they change how a result is computed, not what it is.
+_SOLVER_NAMES = ("warm_start", "center")
 _REFINE_LEVELS = 6  # halvings of the grid spacing before the search stops
 
 
@@ -162,7 +164,7 @@ def _fmt(v) -> str:
 
 
 def _is_solver_control(p: Param) -> bool:
-    return any(p.name.endswith(s) for s in _SOLVER_SUFFIXES)
+    return p.name in _SOLVER_NAMES or any(p.name.endswith(s) for s in _SOLVER_SUFFIXES)
 
 
 def search_space(method: Method | str, params: Iterable[str] | None = None) -> list[Param]:
@@ -173,7 +175,8 @@ def search_space(method: Method | str, params: Iterable[str] | None = None) -> l
     method : Method or str
     params : iterable of str, optional
         Names to search (any parameter of the method).  Default: every parameter except
-        solver stopping controls (names ending in ``_tol`` or ``maxiter``).
+        solver controls (names ending in ``_tol`` or ``maxiter``,
+        and ``warm_start`` and ``center``).
     """
     m = get_method(method) if isinstance(method, str) else method
     if params is None:

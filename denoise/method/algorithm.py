@@ -30,7 +30,9 @@ precomputation (graph, CSR pattern) across calls, or the registry::
 
 from __future__ import annotations
 
+import threading
 import time
+import weakref
 from collections.abc import Generator
 from dataclasses import dataclass
 from functools import cached_property
@@ -80,6 +82,14 @@ PARAMS: tuple[Param, ...] = (
           help="stop CG at relative residual |b - Au| / |b| <= tol (each coordinate)"),
     Param("cg_maxiter", 1000, 1, 100000, kind="int", scale="log",
           help="CG iterations at most per outer iteration"),
+    Param("motion_tol", None, 1e-8, 1.0, scale="log", optional=True,
+          help="also stop CG once the RMS vertex error is provably <= tol x mean edge (off: None)"),
+    Param("center", False, kind="bool",
+          help="work on coordinates relative to the input's centroid (exact translation equivariance)"),
+    Param("warm_start", False, kind="bool",
+          help="start the first balancing from the last run's scaling when V is the same input"),
+    Param("kernel_tol", None, 1e-6, 10.0, scale="log", optional=True,
+          help="rebuild kernel and balancing only after an RMS move of tol x mean edge (None: always)"),
 )
 
 #: The literal reading of the paper, every value spelled out (METHOD.md).
@@ -99,6 +109,10 @@ PAPER = {
     "sinkhorn_maxiter": 1000,
     "cg_tol": 1e-10,
     "cg_maxiter": 1000,
+    "motion_tol": None,
+    "kernel_tol": None,
+    "warm_start": False,
+    "center": False,
 }
 
 PRESETS: dict[str, dict] = {
@@ -113,10 +127,22 @@ PRESETS: dict[str, dict] = {
         "feedback_rounds": 3,
         "kernel": "position-normal",
         "normal_sigma": 0.35,
+        # stopping rules tied to what can be seen (docs/ours-speed.md): CG stops once
+        # the RMS vertex error is below 1 % of the mean edge; the kernel and its
+        # balancing are rebuilt only after the estimate moved 0.3 mean edges (RMS)
+        "motion_tol": 0.01,
+        "kernel_tol": 0.3,
+        "sinkhorn_tol": 1e-6,
+        "warm_start": True,
+        "center": True,
     },
 }
 
 _DEFAULTS = {p.name: p.default for p in PARAMS}
+
+#: The parameters that, with the input, determine the first kernel of a run.
+_FIRST_KERNEL = ("self_loops", "bandwidth_rule", "bandwidth", "bandwidth_scale", "kernel",
+                 "normal_sigma", "balancing")
 
 
 @dataclass
@@ -185,6 +211,10 @@ class OursSolver:
     #: (between the balancing and the solve, and between CG iterations).
     yield_seconds = 0.05
 
+    #: Least seconds between two intermediate estimates (``Progress.estimate``, given
+    #: at the end of an outer iteration, never after the last one).
+    estimate_seconds = 0.1
+
     def __init__(self, F=None, n_vertices: int | None = None, *, topology: Topology | None = None):
         if topology is None:
             if F is None or n_vertices is None:
@@ -194,6 +224,7 @@ class OursSolver:
         self._work: Workspace | None = None  # buffers of steps(), see prepare()
         self._work_graph: KernelGraph | None = None
         self._run: object | None = None  # token of the run that owns the buffers
+        self._first: tuple | None = None  # (parameters, input, first scaling), warm_start
 
     @property
     def graph(self) -> KernelGraph:
@@ -232,8 +263,30 @@ class OursSolver:
         ``info["records"]`` has one dict per outer iteration: ``h``, ``alpha``,
         ``beta``, ``sinkhorn_iterations``, ``sinkhorn_matvecs``, ``sinkhorn_residual``,
         ``sinkhorn_converged``, ``cg_iterations``, ``cg_residual`` (max over x, y, z),
-        ``cg_converged``, ``change`` (max vertex displacement), ``seconds`` and
+        ``cg_converged``, ``change`` (max vertex displacement), ``kernel_built`` (False
+        where ``kernel_tol`` reused the last operators), ``seconds`` and
         ``cpu_seconds``.
+
+        Stopping rules.  ``cg_tol`` stops CG at ``|r_j| <= cg_tol |b_j|`` for each
+        coordinate ``j`` (relative to the coordinates themselves, hence to where the
+        mesh sits).  ``motion_tol`` (``None``: off) adds the absolute bound ``|r_j| <=
+        motion_tol * e * sqrt(n)`` on the whole ``(n, 3)`` residual (Frobenius norm),
+        ``e`` the mean edge length of the input, together with ``|r| <= |r_0| / 10`` (so
+        that many small steps cannot stall), and CG stops at whichever rule is met
+        first: since ``A = I + c L`` with ``L`` positive semidefinite, ``|A^-1 r| <=
+        |r|``, so the RMS vertex error of the solve is then at most ``motion_tol * e``
+        (with it CG uses the plain inner product, so its iterates turn with the mesh).
+        ``kernel_tol`` (``None``: rebuild every step) rebuilds the kernel, its balancing
+        and ``A`` only once the RMS move of the estimate since the last build exceeds
+        ``kernel_tol * e``; in between
+        a step reuses them with a new right-hand side.  ``warm_start`` starts the first
+        balancing from the scaling of the last run of this solver when the input and
+        the kernel's parameters (``_FIRST_KERNEL``) are the same: the same scaling to
+        ``sinkhorn_tol``, found in fewer products.
+
+        Intermediate estimates: at the end of an outer iteration (not the last), at
+        most every :attr:`estimate_seconds`, the Progress carries ``estimate``, the
+        current vertices as a new ``(n, 3)`` array in mesh order.
         """
         p = self._params(params)
         V = np.asarray(V, dtype=np.float64)
@@ -245,6 +298,7 @@ class OursSolver:
             yield Progress(1.0, "no edges: nothing to do", 0)
             return out, {"iterations": 0, "records": records}
         clock = [time.perf_counter()]  # time of the last yield, shared with _throttle
+        shown = clock[0]  # time of the last estimate yielded
         # this run owns the work buffers now; an older generator of this solver that is
         # resumed later stops with an error (_throttle) instead of sharing them
         run = self._run = object()
@@ -257,33 +311,77 @@ class OursSolver:
             v = np.ascontiguousarray(V)  # (n, 3), rows in the graph's order; never written
         else:
             v = np.take(V, g.active, axis=0, out=work.get("v", (g.n, 3)), mode="clip")
+        # center: coordinates relative to the centroid of the system's vertices, so that
+        # a balancing met only to sinkhorn_tol (L 1 != 0) cannot depend on the position
+        shift = v.mean(axis=0) if p["center"] else None
+        if shift is not None:
+            v = np.subtract(v, shift, out=work.get("v", (g.n, 3)))
         u = v  # CG writes u^(k+1) into the buffer that does not hold u^(k)
         x_prev = None
+        # warm start (warm_start=True): the first kernel depends only on the input and
+        # these parameters; when both equal the last run's, its first scaling is valid
+        # as the start of this run's first balancing (same answer to sinkhorn_tol)
+        first_key = tuple(p[name] for name in _FIRST_KERNEL)
+        last = self._first if p["warm_start"] else None
+        if last is not None and last[0] == first_key and np.array_equal(last[1], v):
+            x_prev = last[2]
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
+        ftol = None  # CG's bound on the whole residual, from motion_tol (set at k = 0)
+        rebuild_at = None  # RMS move since the last kernel that triggers a new one
+        u_built = None  # the estimate the last kernel was built from (kernel_tol)
+        ops = None
         for k in range(n_outer):
             t0, c0 = time.perf_counter(), time.process_time()
-            first = k % steps_per_round == 0
+            step = k % steps_per_round
+            first = step == 0
             if first and k > 0:
                 data = data + (v - u)  # residual feedback (extension)
             # rhs: the round's data in every step ('input') or only in its first step
             rhs_src = data if (p["rhs"] == "input" or first) else u
             where = f"outer {k + 1}/{n_outer}"
-            ops, Av = yield from self._throttle(
-                self._assemble_steps(g, u, rhs_src, x_prev, p, work), clock, k / n_outer, where,
-                run)
-            # warm start of the next balancing (ops.x is a work buffer)
-            x_prev = work.get("x_prev", g.n)
-            np.copyto(x_prev, 1.0)
-            np.copyto(x_prev, ops.x, where=ops.x > 0)
-            binfo = ops.balance_info
+            reuse = False
+            if rebuild_at is not None:
+                # RMS vertex move of u since the kernel was built from u_built
+                dK = np.subtract(u, u_built, out=work.get("dU", (g.n, 3)))
+                reuse = float(np.einsum("ij,ij->", dK, dK)) <= rebuild_at
+            if reuse:
+                # the operators of the last rebuild (kernel_every > 1): new b only
+                b, Av = _right_hand_side(ops.A, rhs_src, ops.alpha, ops.beta, work)
+                binfo = BalanceInfo(0, 0, ops.balance_info.residual, ops.balance_info.converged,
+                                    ops.balance_info.zero_rows)
+            else:
+                ops, Av = yield from self._throttle(
+                    self._assemble_steps(g, u, rhs_src, x_prev, p, work), clock, k / n_outer,
+                    where, run)
+                b = ops.b
+                if k == 0 and p["motion_tol"] is not None:
+                    # A = I + c L with L positive semidefinite, so |e| <= |r| for the error
+                    # e of a solve: an RMS residual per vertex of tol * mean edge (of the
+                    # input, the edge lengths of u^(0) = v) bounds the RMS vertex error
+                    mean_edge = float(work.get("lengths", g.n_edges).mean())
+                    ftol = float(p["motion_tol"]) * mean_edge * np.sqrt(g.n)
+                if p["kernel_tol"] is not None:
+                    if k == 0:
+                        mean_edge = float(work.get("lengths", g.n_edges).mean())
+                        rebuild_at = g.n * (float(p["kernel_tol"]) * mean_edge) ** 2
+                    u_built = work.get("u_built", (g.n, 3))
+                    np.copyto(u_built, u)
+                # warm start of the next balancing (ops.x is a work buffer)
+                x_prev = work.get("x_prev", g.n)
+                np.copyto(x_prev, 1.0)
+                np.copyto(x_prev, ops.x, where=ops.x > 0)
+                if k == 0 and p["warm_start"]:
+                    self._first = (first_key, v.copy(), x_prev.copy())
+                binfo = ops.balance_info
             # CG starts at u; when the right-hand side was made from u itself, the
             # initial residual b - A u is already known (written over A u)
-            r0 = np.subtract(ops.b, Av, out=Av) if rhs_src is u else None
-            solve = cg_block_steps(ops.A, ops.b, u, R0=r0, overwrite_r0=True,
-                                   rtol=float(p["cg_tol"]), maxiter=int(p["cg_maxiter"]),
-                                   yield_every=1, work=work, x_name=f"u{k % 2}")
+            r0 = np.subtract(b, Av, out=Av) if rhs_src is u else None
+            solve = cg_block_steps(ops.A, b, u, R0=r0, overwrite_r0=True,
+                                   rtol=float(p["cg_tol"]), ftol=ftol, maxiter=int(p["cg_maxiter"]),
+                                   yield_every=1, work=work, x_name=f"u{k % 2}",
+                                   true_residual=p["motion_tol"] is None)
             u_new, cinfo = yield from self._throttle(solve, clock, (k + 0.5) / n_outer,
                                                      f"{where}: CG it", run)
             dU = np.subtract(u_new, u, out=work.get("dU", (g.n, 3)))
@@ -300,6 +398,7 @@ class OursSolver:
                 "sinkhorn_residual": binfo.residual,
                 "sinkhorn_converged": binfo.converged,
                 "zero_rows": binfo.zero_rows,
+                "kernel_built": not reuse,
                 "cg_iterations": cinfo.iterations,
                 "cg_residual": cinfo.max_residual,
                 "cg_converged": cinfo.converged,
@@ -308,12 +407,18 @@ class OursSolver:
             }
             rec["cpu_seconds"] = time.process_time() - c0
             records.append(rec)
-            clock[0] = time.perf_counter()
+            now = clock[0] = time.perf_counter()
+            estimate = None
+            if k + 1 < n_outer and now - shown >= self.estimate_seconds:
+                shown = now
+                estimate = V.copy()
+                estimate[g.active] = u if shift is None else u + shift
             yield Progress((k + 1) / n_outer,
                            f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
-                           f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1)
+                           f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1, estimate)
             self._check_owner(run)
-        out[g.active] = u  # out is a new array: nothing returned is a work buffer
+        # out is a new array: nothing returned is a work buffer
+        out[g.active] = u if shift is None else u + shift
         info = {
             "iterations": len(records),
             "records": records,
@@ -404,8 +509,8 @@ class OursSolver:
                                              "z", "p", "tmp", "w")),
         ]:
             work.get(name, (3, n) if name == "ut" else shape)
-        if not g.identity:
-            work.get("v", (n, 3))
+        work.get("v", (n, 3))  # the input in the graph's order, or centered
+        work.get("u_built", (n, 3))  # kernel_tol: the estimate of the last kernel
         self._work, self._work_graph = work, g
         return work
 
@@ -480,18 +585,7 @@ class OursSolver:
         np.subtract(1.0 + c, a_diag, out=a_diag)
         A = g.matrix(g.fill_into(a_ext, a_diag, work.get("A_data", nnz)))
         yield "system matrix"
-        # b = (I + alpha L) v, with L v = (A v - v) / c, so W itself is never formed;
-        # one product with the (n, 3) block
-        Av = work.get("Av", (n, 3))
-        Av.fill(0.0)
-        add_product(A, V, Av)
-        b = work.get("b", (n, 3))
-        if c > 0:
-            np.subtract(Av, V, out=b)
-            b *= alpha / c
-            b += V
-        else:
-            np.copyto(b, V)
+        b, Av = _right_hand_side(A, V, alpha, beta, work)
         return Operators(g, h, s, K, x, w_edges, w_diag, alpha, beta, A, b, binfo), Av
 
     def _params(self, params) -> dict:
@@ -508,6 +602,27 @@ class OursSolver:
                 next(gen)
             except StopIteration as stop:
                 return stop.value
+
+
+def _right_hand_side(A, V, alpha: float, beta: float, work: Workspace):
+    """``(b, A V)`` with ``b = (I + alpha L) V`` in the buffers ``b`` and ``Av`` of ``work``.
+
+    ``L V = (A V - V) / c`` with ``c = alpha + beta``, so ``W`` itself is never formed:
+    one product with the ``(n, 3)`` block.
+    """
+    n = V.shape[0]
+    c = alpha + beta
+    Av = work.get("Av", (n, 3))
+    Av.fill(0.0)
+    add_product(A, V, Av)
+    b = work.get("b", (n, 3))
+    if c > 0:
+        np.subtract(Av, V, out=b)
+        b *= alpha / c
+        b += V
+    else:
+        np.copyto(b, V)
+    return b, Av
 
 
 def denoise(V, F, *, preset: str | None = "paper", topology: Topology | None = None, **params):
@@ -541,8 +656,32 @@ def denoise(V, F, *, preset: str | None = "paper", topology: Topology | None = N
     return OursSolver(topology=topology).run(V, **values)
 
 
+#: Idle solvers per topology, reused by the registry's runs (:func:`_iterate`).
+_POOL: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+_POOL_LOCK = threading.Lock()
+#: Idle solvers kept per topology (each holds its work buffers: 385 MB at 618k vertices).
+POOL_IDLE = 2
+
+
 def _iterate(V, F, *, topology, **params):
-    return (yield from OursSolver(topology=topology).steps(V, **params))
+    """The registry's run: a solver of this topology's pool, or a new one.
+
+    A run takes an idle solver (its graph, CSR pattern and work buffers ready) and
+    gives it back when it ends or is closed, so that a slider change does not rebuild
+    them; concurrent runs on one topology get different solvers.
+    """
+    with _POOL_LOCK:
+        idle = _POOL.setdefault(topology, [])
+        solver = idle.pop() if idle else None
+    if solver is None:
+        solver = OursSolver(topology=topology)
+    try:
+        return (yield from solver.steps(V, **params))
+    finally:
+        with _POOL_LOCK:
+            idle = _POOL.setdefault(topology, [])
+            if len(idle) < POOL_IDLE:
+                idle.append(solver)
 
 
 OURS = Method(

@@ -291,6 +291,8 @@ def cg_block_steps(
     yield_every: int = 0,
     work: Workspace | None = None,
     x_name: str = "cg_x",
+    true_residual: bool = True,
+    ftol: float | None = None,
 ) -> Generator[int, None, tuple[np.ndarray, CGInfo]]:
     """Generator form of :func:`cg` on ``(n, k)`` arrays; returns ``(X, info)``.
 
@@ -323,6 +325,14 @@ def cg_block_steps(
         must not be that buffer), overwritten by the next solve that uses the name.
     x_name : str
         Name of the iterate's buffer in ``work``.
+    ftol : float, optional
+        Also stop once the Frobenius norm of the whole residual block is ``<= ftol``
+        and ``<= |R0| / 10`` (at least a tenth of the initial residual is removed).
+        With it the inner product is the plain one (every column weighted 1), so the
+        iterates are equivariant under rotations of the columns, as this bound is.
+    true_residual : bool
+        Recompute the residual ``B - A X`` at the end for ``info.residual`` (one more
+        product); ``False`` reports the recursive residual the stopping rule used.
 
     Yields
     ------
@@ -378,6 +388,11 @@ def cg_block_steps(
     rr_cols = cols.dots(R, R)
     size = np.where(bnorm > 0, bnorm, np.sqrt(rr_cols))
     weight = 1.0 / np.where(size > 0, size, 1.0) ** 2
+    if ftol is not None:
+        weight = np.ones(k)
+    # the whole-block bound, never above a tenth of the initial residual: a solve whose
+    # start already meets ftol still takes its step (no stall of many small steps)
+    ftol2 = -1.0 if ftol is None else min(float(ftol) ** 2, 0.01 * float(rr_cols.sum()))
     rr = float(weight @ rr_cols)
     P = _buffer(work, "cg_p", (n, k))
     np.copyto(P, R)
@@ -386,7 +401,10 @@ def cg_block_steps(
     x, r, p = X.reshape(-1), R.reshape(-1), P.reshape(-1)
     Q = _buffer(work, "cg_q", (n, k))  # A P, one buffer for every iteration
     it = 0
-    while np.any(np.sqrt(rr_cols) > bound) and it < maxiter:
+    def unconverged(rr_cols):
+        return bool(np.any(np.sqrt(rr_cols) > bound)) and not rr_cols.sum() <= ftol2
+
+    while unconverged(rr_cols) and it < maxiter:
         it += 1
         Q.fill(0.0)
         add_product(A, P, Q)
@@ -403,10 +421,13 @@ def cg_block_steps(
         rr = rr_new
         if callback is not None:
             callback(X)
-        if yield_every and it % yield_every == 0 and np.any(np.sqrt(rr_cols) > bound):
+        if yield_every and it % yield_every == 0 and unconverged(rr_cols):
             yield it
-    res = add_product(A, X, np.negative(B, out=Q))  # A X - B
-    rnorm = np.sqrt(cols.dots(res, res))
+    if true_residual:
+        res = add_product(A, X, np.negative(B, out=Q))  # A X - B
+        rnorm = np.sqrt(cols.dots(res, res))
+    else:
+        rnorm = np.sqrt(rr_cols)
     rel = np.divide(rnorm, bnorm, out=rnorm.copy(), where=bnorm > 0)
-    converged = bool(np.all(np.sqrt(rr_cols) <= bound))
+    converged = not unconverged(rr_cols)
     return X, CGInfo(it, rel, converged)

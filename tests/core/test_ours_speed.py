@@ -1,0 +1,178 @@
+"""Method ``ours``: the stopping rules of ``default``, solver reuse, intermediate estimates.
+
+No timing here: the speed is measured by ``benchmarks/bench_default.py`` (docs/ours-speed.md).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import icosphere
+
+from carpal_denoise import Topology, add_noise, get_method
+from carpal_denoise.method import algorithm
+from carpal_denoise.method.algorithm import PAPER, PRESETS, OursSolver
+
+
+def noisy_sphere(sub=3, level=0.5, seed=4):
+    V, F = icosphere(sub)
+    return V, add_noise(V, F, level, model="normal", seed=seed), F
+
+
+def mean_edge(V, F):
+    e = Topology(F, len(V)).edges
+    return float(np.linalg.norm(V[e[:, 0]] - V[e[:, 1]], axis=1).mean())
+
+
+ONE_STEP = {**PAPER, "rhs": "previous", "alpha": 0.0, "beta": 4.0, "outer_iterations": 1,
+            "kernel": "position-normal", "normal_sigma": 0.35}
+
+
+@pytest.mark.parametrize("tol", [0.05, 0.01, 0.002])
+def test_motion_tol_bounds_the_rms_vertex_error_of_a_solve(tol):
+    _, N, F = noisy_sphere()
+    solver = OursSolver(F, len(N))
+    exact, info_exact = solver.run(N, **{**ONE_STEP, "cg_tol": 1e-13})
+    U, info = solver.run(N, **{**ONE_STEP, "motion_tol": tol})
+    rms = np.sqrt(((U - exact) ** 2).sum(axis=1).mean())
+    assert rms <= tol * mean_edge(N, F)
+    # the rule did stop early (the test can fail): fewer iterations, a different answer
+    assert info["records"][0]["cg_iterations"] < info_exact["records"][0]["cg_iterations"]
+    assert rms > 0
+
+
+def test_motion_tol_does_not_stall_many_small_steps():
+    _, N, F = noisy_sphere()
+    small = {**ONE_STEP, "beta": 0.01, "outer_iterations": 40}
+    solver = OursSolver(F, len(N))
+    exact, _ = solver.run(N, **small)
+    U, info = solver.run(N, **{**small, "motion_tol": 0.05})
+    # each step moves far less than 5 % of an edge, yet every step is taken
+    assert all(r["cg_iterations"] >= 1 for r in info["records"])
+    moved, err = np.linalg.norm(exact - N, axis=1).mean(), np.linalg.norm(U - exact, axis=1).mean()
+    assert err < 0.1 * moved
+
+
+def test_kernel_tol_reuses_the_operators_until_the_mesh_moved():
+    _, N, F = noisy_sphere()
+    params = {**PRESETS["default"], "warm_start": False}
+    solver = OursSolver(F, len(N))
+    U_every, info_every = solver.run(N, **{**params, "kernel_tol": None})
+    U_never, info_never = solver.run(N, **{**params, "kernel_tol": 10.0})
+    U, info = solver.run(N, **params)
+    built = [r["kernel_built"] for r in info["records"]]
+    assert all(r["kernel_built"] for r in info_every["records"])
+    assert [r["kernel_built"] for r in info_never["records"]] == [True] + [False] * 23
+    assert built[0] and 1 < sum(built) < len(built)
+    # reused steps did no balancing
+    assert all(r["sinkhorn_matvecs"] == 0 for r, b in zip(info["records"], built) if not b)
+    # the reuse changes the answer a little, a kernel never rebuilt changes it more
+    e = mean_edge(N, F)
+    d = np.sqrt(((U - U_every) ** 2).sum(axis=1).mean())
+    d_never = np.sqrt(((U_never - U_every) ** 2).sum(axis=1).mean())
+    assert 0 < d < 0.1 * e and d < d_never
+
+
+def test_warm_start_only_for_the_same_input_and_kernel():
+    _, N, F = noisy_sphere()
+    solver = OursSolver(F, len(N))
+    params = PRESETS["default"]
+    U1, info1 = solver.run(N, **params)
+    U2, info2 = solver.run(N, **{**params, "beta": 3.0})  # beta is not in the first kernel
+    cold = info1["records"][0]["sinkhorn_matvecs"]
+    assert info2["records"][0]["sinkhorn_matvecs"] < cold
+    fresh, _ = OursSolver(F, len(N)).run(N, **{**params, "beta": 3.0})
+    np.testing.assert_allclose(U2, fresh, atol=1e-3 * mean_edge(N, F))
+    # another input, or another kernel parameter: a cold start again
+    _, info3 = solver.run(N * 1.01, **params)
+    assert info3["records"][0]["sinkhorn_matvecs"] == OursSolver(F, len(N)).run(
+        N * 1.01, **params)[1]["records"][0]["sinkhorn_matvecs"]
+    solver.run(N, **params)
+    _, info4 = solver.run(N, **{**params, "normal_sigma": 0.5})
+    assert info4["records"][0]["sinkhorn_matvecs"] == OursSolver(F, len(N)).run(
+        N, **{**params, "normal_sigma": 0.5})[1]["records"][0]["sinkhorn_matvecs"]
+
+
+def test_center_makes_loose_balancing_translation_equivariant():
+    _, N, F = noisy_sphere()
+    t = np.array([300.0, -200.0, 500.0])
+    loose = {**PRESETS["default"], "sinkhorn_tol": 1e-4}
+    solver = OursSolver(F, len(N))
+    for center, bound in ((True, 1e-9), (False, None)):
+        U = solver.run(N, **{**loose, "center": center})[0]
+        Ut = solver.run(N + t, **{**loose, "center": center})[0]
+        err = np.abs(Ut - t - U).max()
+        if bound is not None:
+            assert err < bound
+        else:  # without centering the position leaks in through L 1 != 0
+            assert err > 1e3 * 1e-9
+
+
+def test_registry_reuses_one_solver_per_topology_and_concurrent_runs_get_their_own():
+    _, N, F = noisy_sphere(sub=2)
+    topo = Topology(F, len(N))
+    m = get_method("ours")
+    ref = OursSolver(topology=topo).run(N, **{**PRESETS["default"], "warm_start": False})[0]
+    m.run(N, F, preset="default", topology=topo)
+    pool = algorithm._POOL[topo]
+    assert len(pool) == 1
+    solver = pool[0]
+    res = m.run(N, F, preset="default", topology=topo, warm_start=False)
+    assert algorithm._POOL[topo] == [solver]  # taken and given back, not rebuilt
+    np.testing.assert_array_equal(res.U, ref)
+    # two generators at once: the second gets a new solver; both give the right answer
+    g1 = m.steps(N, F, preset="default", topology=topo, warm_start=False)
+    g2 = m.steps(N, F, preset="default", topology=topo, warm_start=False)
+    next(g1)
+    next(g2)
+    assert algorithm._POOL[topo] == []
+    out = []
+    for g in (g1, g2):
+        while True:
+            try:
+                next(g)
+            except StopIteration as stop:
+                out.append(stop.value.U)
+                break
+    for U in out:
+        np.testing.assert_array_equal(U, ref)
+    assert len(algorithm._POOL[topo]) == 2
+    # a closed (cancelled) run gives its solver back too
+    g3 = m.steps(N, F, preset="default", topology=topo)
+    next(g3)
+    assert len(algorithm._POOL[topo]) == 1
+    g3.close()
+    assert len(algorithm._POOL[topo]) == 2
+
+
+def test_progress_carries_intermediate_estimates(monkeypatch):
+    _, N, F = noisy_sphere(sub=2)
+    monkeypatch.setattr(OursSolver, "estimate_seconds", 0.0)
+    m = get_method("ours")
+    gen = m.steps(N, F, preset="paper", outer_iterations=3)
+    estimates = {}
+    while True:
+        try:
+            p = next(gen)
+        except StopIteration as stop:
+            res = stop.value
+            break
+        if p.estimate is not None:
+            estimates[p.iteration] = p.estimate
+    assert sorted(estimates) == [1, 2]  # not after the last iteration: the result follows
+    for k, U in estimates.items():
+        np.testing.assert_array_equal(U, m.run(N, F, preset="paper", outer_iterations=k).U)
+        assert not np.shares_memory(U, res.U)
+    # the default draws every 0.1 s at most: a short run on a tiny mesh gives none
+    monkeypatch.setattr(OursSolver, "estimate_seconds", 1e9)
+    assert all(p.estimate is None for p in _progress(m, N, F))
+
+
+def _progress(m, N, F):
+    gen = m.steps(N, F, preset="default")
+    out = []
+    while True:
+        try:
+            out.append(next(gen))
+        except StopIteration:
+            return out

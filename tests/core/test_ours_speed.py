@@ -65,7 +65,7 @@ def test_kernel_tol_reuses_the_operators_until_the_mesh_moved():
     assert [r["kernel_built"] for r in info_never["records"]] == [True] + [False] * 23
     assert built[0] and 1 < sum(built) < len(built)
     # reused steps did no balancing
-    assert all(r["sinkhorn_matvecs"] == 0 for r, b in zip(info["records"], built) if not b)
+    assert all(r["sinkhorn_matvecs"] == 0 for r, b in zip(info["records"], built, strict=True) if not b)
     # the reuse changes the answer a little, a kernel never rebuilt changes it more
     e = mean_edge(N, F)
     d = np.sqrt(((U - U_every) ** 2).sum(axis=1).mean())

@@ -267,6 +267,11 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="default", help="preset of ours for the redraw part")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
+    from carpal_denoise.runtime import limit_blas_threads
+
+    # as `python -m carpal_denoise.app` does: one BLAS thread (threaded BLAS updates of
+    # small vectors spin on a loaded machine, up to 10x the method's time here)
+    limit_blas_threads()
     parts = {p.strip() for p in args.only.split(",")}
     numbers: dict = {}
 

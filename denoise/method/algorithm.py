@@ -30,6 +30,7 @@ precomputation (graph, CSR pattern) across calls, or the registry::
 
 from __future__ import annotations
 
+import hashlib
 import threading
 import time
 import weakref
@@ -129,10 +130,12 @@ PRESETS: dict[str, dict] = {
         "normal_sigma": 0.35,
         # stopping rules tied to what can be seen (docs/ours-speed.md): CG stops once
         # the RMS vertex error is below 1 % of the mean edge; the kernel and its
-        # balancing are rebuilt only after the estimate moved 0.3 mean edges (RMS)
+        # balancing are rebuilt only after the estimate moved 0.3 mean edges (RMS);
+        # balancing to 1e-4 on centered coordinates (a drift of at most beta * 1e-4
+        # times the distance to the centroid per step)
         "motion_tol": 0.01,
         "kernel_tol": 0.3,
-        "sinkhorn_tol": 1e-6,
+        "sinkhorn_tol": 1e-4,
         "warm_start": True,
         "center": True,
     },
@@ -224,7 +227,8 @@ class OursSolver:
         self._work: Workspace | None = None  # buffers of steps(), see prepare()
         self._work_graph: KernelGraph | None = None
         self._run: object | None = None  # token of the run that owns the buffers
-        self._first: tuple | None = None  # (parameters, input, first scaling), warm_start
+        # (parameters, digest of the input, first scaling) of the last run, warm_start
+        self._first: tuple | None = None
 
     @property
     def graph(self) -> KernelGraph:
@@ -241,7 +245,7 @@ class OursSolver:
         every array of an outer iteration (edge lengths, CSR data of ``K`` and ``A``,
         balancing and CG vectors), allocated and written once here so that a run
         touches no fresh memory (first-touch page faults cost up to a few hundred ms
-        on a large mesh).  They take about ``(6 E + 2 nnz + 46 n) * 8`` bytes (385 MB at
+        on a large mesh).  They take about ``(6 E + 2 nnz + 49 n) * 8`` bytes (400 MB at
         618k vertices) and are reused by every later run.  Without this call
         :meth:`steps` allocates them itself on first use without writing them first
         (a one-shot run pays no extra pass).
@@ -323,7 +327,8 @@ class OursSolver:
         # as the start of this run's first balancing (same answer to sinkhorn_tol)
         first_key = tuple(p[name] for name in _FIRST_KERNEL)
         last = self._first if p["warm_start"] else None
-        if last is not None and last[0] == first_key and np.array_equal(last[1], v):
+        digest = hashlib.blake2b(v.data, digest_size=16).digest() if p["warm_start"] else None
+        if last is not None and last[0] == first_key and last[1] == digest:
             x_prev = last[2]
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
@@ -373,7 +378,7 @@ class OursSolver:
                 np.copyto(x_prev, 1.0)
                 np.copyto(x_prev, ops.x, where=ops.x > 0)
                 if k == 0 and p["warm_start"]:
-                    self._first = (first_key, v.copy(), x_prev.copy())
+                    self._first = (first_key, digest, x_prev.copy())
                 binfo = ops.balance_info
             # CG starts at u; when the right-hand side was made from u itself, the
             # initial residual b - A u is already known (written over A u)

@@ -285,8 +285,9 @@ class OursSolver:
         ``kernel_tol * e``; in between
         a step reuses them with a new right-hand side.  ``warm_start`` starts the first
         balancing from the scaling of the last run of this solver when the input and
-        the kernel's parameters (``_FIRST_KERNEL``) are the same: the same scaling to
-        ``sinkhorn_tol``, found in fewer products.
+        the kernel's parameters (``_FIRST_KERNEL``) are the same: that scaling meets
+        ``sinkhorn_tol`` on the same kernel, so one product confirms it and the run is
+        bit-identical to a cold one.
 
         Intermediate estimates: at the end of an outer iteration (not the last), at
         most every :attr:`estimate_seconds`, the Progress carries ``estimate``, the

@@ -82,7 +82,9 @@ def test_warm_start_only_for_the_same_input_and_kernel():
     cold = info1["records"][0]["sinkhorn_matvecs"]
     assert info2["records"][0]["sinkhorn_matvecs"] < cold
     fresh, _ = OursSolver(F, len(N)).run(N, **{**params, "beta": 3.0})
-    np.testing.assert_allclose(U2, fresh, atol=1e-3 * mean_edge(N, F))
+    # the stored scaling already meets the tolerance on the same kernel: it is returned
+    # as it is, so the result equals a cold run's bit for bit
+    np.testing.assert_array_equal(U2, fresh)
     # another input, or another kernel parameter: a cold start again
     _, info3 = solver.run(N * 1.01, **params)
     assert info3["records"][0]["sinkhorn_matvecs"] == OursSolver(F, len(N)).run(

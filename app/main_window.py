@@ -70,6 +70,9 @@ PROGRESS_MS = 100
 #: Least interval between two drawings of a running method's intermediate estimate
 #: (``Progress.estimate``); the newest one waits at most this long.
 ESTIMATE_MS = 100
+#: A run's estimates are drawn only once it has run this long: a short run is not slowed
+#: by renders (the GUI thread's VTK render holds the GIL) and shows its result at once.
+ESTIMATE_AFTER_MS = 250
 RECENT_MAX = 8
 SCALES = (1, 2, 3, 4)
 #: Table columns shown for a real scan (no ground truth: the others would be n/a).
@@ -204,6 +207,7 @@ class MainWindow(QMainWindow):
         self._progress_timer.timeout.connect(self._refresh_progress_bar)
         self._estimates: dict[str, object] = {}  # slot key -> newest undrawn estimate
         self._estimate_shown = 0.0  # time.perf_counter() of the last estimate drawn
+        self._slot_started: dict[str, float] = {}  # slot key -> start of its run
         self._estimate_timer = QTimer(self)
         self._estimate_timer.setSingleShot(True)
         self._estimate_timer.timeout.connect(self._draw_estimates)
@@ -483,7 +487,9 @@ class MainWindow(QMainWindow):
             return
         self._fractions[key] = float(progress.fraction)
         estimate = getattr(progress, "estimate", None)
-        if estimate is not None and key.startswith("slot:"):
+        started = self._slot_started.get(key[5:], 0.0)
+        if (estimate is not None and key.startswith("slot:")
+                and 1000 * (time.perf_counter() - started) >= ESTIMATE_AFTER_MS):
             self._estimates[key[5:]] = estimate
             if not self._estimate_timer.isActive():
                 wait = ESTIMATE_MS - 1000 * (time.perf_counter() - self._estimate_shown)
@@ -600,6 +606,7 @@ class MainWindow(QMainWindow):
         self.table_model.clear_result(key)
         self.grid.update_view(key, title=st.view_title(key))
         self._fractions[f"slot:{key}"] = 0.0
+        self._slot_started[key] = time.perf_counter()
         self.runner.start(f"slot:{key}", slot_job, *slot_args(slot, st.case), priority=priority)
         self._update_progress()
 

@@ -42,6 +42,7 @@ from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.mesh.validate import MeshError, as_mesh
 from carpal_denoise.method.balancing import BALANCERS, BalanceInfo, balance_steps
 from carpal_denoise.method.kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
+from carpal_denoise.method.normals import FACE_GRAPHS, FACE_RANGES, face_filter_steps, use_face_scheme
 from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
 from carpal_denoise.registry import Method, Param, Progress
 
@@ -80,6 +81,34 @@ PARAMS: tuple[Param, ...] = (
           help="stop CG at relative residual |b - Au| / |b| <= tol (each coordinate)"),
     Param("cg_maxiter", 1000, 1, 100000, kind="int", scale="log",
           help="CG iterations at most per outer iteration"),
+    # extension: the feature-preserving scheme on face normals (method/normals.py)
+    Param("scheme", "vertices", kind="choice", choices=("vertices", "face-normals", "auto"),
+          help="vertices: Algorithm 1; face-normals: the balanced filter on face normals + "
+          "vertex update; auto: face-normals where the noisy mesh has creases"),
+    Param("feature_threshold", 0.03, 0.0, 1.0,
+          help="auto: share of face pairs with a guidance jump > 30 deg that selects face-normals"),
+    Param("face_rounds", 12, 1, 100, kind="int",
+          help="face-normals: rounds of (normal filter, vertex update)"),
+    Param("face_normal_iterations", 1, 1, 20, kind="int",
+          help="face-normals: kernel/balance/solve passes per round"),
+    Param("face_vertex_iterations", 2, 1, 200, kind="int",
+          help="face-normals: vertex-update steps per round"),
+    Param("face_beta", 30.0, 0.1, 1000.0, scale="log",
+          help="face-normals: smoothing weight of (I + beta L) n = n0 on the face graph"),
+    Param("face_sigma_s", 1.0, 0.05, 10.0, scale="log",
+          help="face-normals: spatial width, x mean adjacent-centroid distance"),
+    Param("face_sigma_r", 0.25, 0.01, 2.0, scale="log",
+          help="face-normals: range width on guidance-normal differences"),
+    Param("face_range", "gaussian", kind="choice", choices=tuple(FACE_RANGES),
+          help="face-normals: range kernel (gaussian, or tukey edge stopping)"),
+    Param("face_graph", "vertex", kind="choice", choices=tuple(FACE_GRAPHS),
+          help="face-normals: face pairs sharing a vertex or an edge"),
+    Param("face_guidance", "patch", kind="choice", choices=("patch", "normals"),
+          help="face-normals: guidance of the first pass, flattest patch mean or the normals"),
+    Param("face_tangential", 0.2, 0.0, 1.0,
+          help="face-normals: tangential relaxation per vertex step, off at creases"),
+    Param("face_tol", 1e-3, 1e-12, 1e-1, scale="log",
+          help="face-normals: balancing and CG tolerance"),
 )
 
 #: The literal reading of the paper, every value spelled out (METHOD.md).
@@ -113,6 +142,26 @@ PRESETS: dict[str, dict] = {
         "feedback_rounds": 3,
         "kernel": "position-normal",
         "normal_sigma": 0.35,
+        # meshes with creases (read on the noisy input): the face-normal scheme,
+        # chosen on fandisk and block, seed 100 (docs/ours-default.md)
+        "scheme": "auto",
+        "feature_threshold": 0.03,
+        "face_rounds": 12,
+        "face_normal_iterations": 1,
+        "face_vertex_iterations": 2,
+        "face_beta": 30.0,
+        "face_sigma_s": 1.0,
+        "face_sigma_r": 0.25,
+        "face_range": "gaussian",
+        "face_graph": "vertex",
+        "face_guidance": "patch",
+        "face_tangential": 0.2,
+        "face_tol": 1e-3,
+    },
+    # the face-normal scheme on every mesh, whatever the detector says
+    "feature": {
+        **PAPER,
+        "scheme": "face-normals",
     },
 }
 
@@ -239,6 +288,8 @@ class OursSolver:
         V = np.asarray(V, dtype=np.float64)
         if V.shape != (self.topology.n_vertices, 3):
             raise MeshError(f"V should have shape ({self.topology.n_vertices}, 3), shape is {V.shape}")
+        if p["scheme"] != "vertices" and use_face_scheme(V, self.topology, p):
+            return (yield from face_filter_steps(self.topology, V, p))  # method/normals.py
         out = V.copy()
         records: list[dict] = []
         if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:

@@ -1,0 +1,343 @@
+"""Feature-preserving scheme of method ``ours``: the balanced filter on face normals.
+
+An extension (not in the paper; off in presets ``paper`` and ``default``), selected by
+``scheme='face-normals'``.  It keeps the three parts of Algorithm 1 -- a data-adaptive
+Gaussian kernel, symmetric balancing to a doubly stochastic ``W``, an implicit solve --
+but applies them to the unit face normals on the face graph, as the two-stage
+feature-preserving filters do (filter the normals, then fit the vertices to them).
+Each of ``rounds`` rounds:
+
+1. face normals ``n0``, centroids ``c`` of the current mesh;
+2. ``normal_iterations`` times, from the guidance ``g`` (``g = n0`` at the start of a
+   round): kernel on face pairs ``(i, j)`` sharing a vertex (``face_graph='vertex'``)
+   or an edge (``'edge'``)::
+
+       s_ij = exp(-|c_i - c_j|^2 / 2 sigma_s^2) * rho(|g_i - g_j|)
+
+   with ``sigma_s = face_sigma_s`` times the mean centroid distance of edge-adjacent
+   faces, ``rho`` Gaussian of width ``face_sigma_r`` (``face_range='gaussian'``) or
+   Tukey's bi-weight (``'tukey'``, exactly 0 past the width: edge stopping);
+   ``K = S + I``, balanced to ``W = X K X`` (``x_i (K x)_i = 1``), ``L = I - W``, and
+   ``(I + face_beta L) g' = n0`` solved by CG (the right-hand side is the round's
+   normals, as ``rhs='input'`` in Eq. 16 with ``alpha = 0``); ``g = g' / |g'|``.
+   Each pass re-reads the kernel on the previous pass's result: a rolling guidance;
+3. ``vertex_iterations`` steps moving the vertices towards ``g`` (Sun et al. 2007):
+   ``x_i += 1/|F_i| sum_f g_f (g_f . (c_f - x_i))``.
+
+Since ``W`` is symmetric with unit row sums, the filter ``(I + beta L)^{-1}`` is a
+symmetric, doubly stochastic averaging of the normals (every face gives as much weight
+as it receives), computed without forming the inverse.
+
+The face graph depends only on the connectivity and is cached per topology.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Generator
+
+import numpy as np
+import scipy.sparse as sp
+
+from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.method.balancing import knight_ruiz
+from carpal_denoise.method.solve import cg
+from carpal_denoise.registry import Progress
+
+__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "face_filter_steps", "feature_share",
+           "filter_face_normals", "guidance_normals", "use_face_scheme", "vertex_update"]
+
+FACE_GRAPHS = {
+    "vertex": "faces sharing a vertex (the vertex ring of a face)",
+    "edge": "faces sharing an edge (three neighbours)",
+}
+FACE_RANGES = {
+    "gaussian": "exp(-|g_i - g_j|^2 / 2 sigma_r^2)",
+    "tukey": "(1 - (|g_i - g_j| / sigma_r)^2)^2 below sigma_r, 0 above (edge stopping)",
+}
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _unit(X: np.ndarray) -> np.ndarray:
+    n = np.sqrt(np.einsum("ij,ij->i", X, X))
+    return np.divide(X, n[:, None], out=np.zeros_like(X), where=n[:, None] > 0)
+
+
+def face_geometry(U: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Unit normals (zero rows for degenerate faces), areas and centroids of the faces."""
+    a, b, c = U.take(F[:, 0], axis=0), U.take(F[:, 1], axis=0), U.take(F[:, 2], axis=0)
+    X = np.cross(b - a, c - a)
+    return _unit(X), 0.5 * np.sqrt(np.einsum("ij,ij->i", X, X)), (a + b + c) / 3.0
+
+
+class FaceGraph:
+    """Face pairs of one mesh, as the upper triangle of a symmetric CSR pattern.
+
+    Parameters
+    ----------
+    topology : Topology
+    kind : {'vertex', 'edge'}
+        See :data:`FACE_GRAPHS`.
+
+    Attributes
+    ----------
+    pairs : numpy.ndarray, shape (P, 2)
+        Face pairs ``i < j``.
+    edge_pairs : numpy.ndarray, shape (Pe, 2)
+        Faces sharing an edge (for the mean centroid distance).
+    """
+
+    def __init__(self, topology: Topology, kind: str):
+        if kind not in FACE_GRAPHS:
+            raise ValueError(f"face graph must be one of {', '.join(FACE_GRAPHS)}, got {kind!r}")
+        self.m = topology.n_faces
+        self.edge_pairs = topology.face_adjacency_edge
+        if kind == "edge":
+            pairs = self.edge_pairs
+        else:
+            B = sp.triu(topology.face_adjacency_vertex, k=1).tocoo()
+            pairs = np.stack([B.row, B.col], axis=1).astype(np.int64)
+        self.pairs = pairs
+        m, P = self.m, len(pairs)
+        # symmetric pattern with the diagonal: slot k of the data holds pair k (upper),
+        # P + k its mirror, 2P + i the diagonal entry i
+        rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(m)])
+        cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(m)])
+        order = np.lexsort((cols, rows))
+        self._slot = np.argsort(order)  # slot -> position in the CSR data
+        self._order = order
+        self.indices = cols[order].astype(np.int32)
+        self.indptr = np.zeros(m + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=m), out=self.indptr[1:])
+        self.P = P
+
+    @classmethod
+    def for_topology(cls, topology: Topology, kind: str) -> FaceGraph:
+        """The graph of ``topology`` (built once, cached weakly with it)."""
+        store = _CACHE.setdefault(topology, {})
+        key = ("face-graph", kind)
+        if key not in store:
+            store[key] = cls(topology, kind)
+        return store[key]
+
+    def matrix(self, pair_values: np.ndarray, diag) -> sp.csr_matrix:
+        """Symmetric ``(m, m)`` CSR with ``pair_values`` off the diagonal and ``diag`` on it."""
+        ext = np.concatenate([pair_values, pair_values, np.broadcast_to(diag, (self.m,))])
+        return sp.csr_matrix((ext[self._order], self.indices, self.indptr), shape=(self.m, self.m))
+
+
+def _range_weight(d2: np.ndarray, sigma: float, kind: str) -> np.ndarray:
+    if kind == "gaussian":
+        return np.exp(d2 * (-0.5 / sigma**2))
+    if kind == "tukey":
+        r = np.minimum(d2 / sigma**2, 1.0)
+        return (1.0 - r) ** 2
+    raise ValueError(f"face range kernel must be one of {', '.join(FACE_RANGES)}, got {kind!r}")
+
+
+def filter_face_normals(graph: FaceGraph, N0: np.ndarray, C: np.ndarray, *, iterations: int,
+                        beta: float, sigma_s: float, sigma_r: float, range_kernel: str = "gaussian",
+                        guidance: np.ndarray | None = None, tol: float = 1e-6,
+                        records: list | None = None) -> np.ndarray:
+    """Balanced implicit filter of the face normals ``N0`` (step 2 of the module docstring).
+
+    Parameters
+    ----------
+    graph : FaceGraph
+    N0 : numpy.ndarray, shape (m, 3)
+        Unit face normals (the right-hand side of every solve).
+    C : numpy.ndarray, shape (m, 3)
+        Face centroids.
+    iterations : int
+        Passes of (kernel, balancing, solve); each reads the kernel on the last result.
+    beta : float
+        Smoothing weight of ``(I + beta L) g = N0``.
+    sigma_s : float
+        Absolute width of the spatial term.
+    sigma_r : float
+        Width of the range term on guidance differences.
+    range_kernel : {'gaussian', 'tukey'}
+    guidance : numpy.ndarray, shape (m, 3), optional
+        Guidance of the first pass (default ``N0``); later passes use the last result.
+    tol : float
+        Tolerance of the balancing (``max |x (Kx) - 1|``) and relative CG residual
+        (keyword only).
+    records : list, optional
+        Receives a dict per pass (balancing and CG iterations).
+
+    Returns
+    -------
+    numpy.ndarray, shape (m, 3)
+        Unit filtered normals (a new array).
+    """
+    pairs = graph.pairs
+    dc = C.take(pairs[:, 0], axis=0) - C.take(pairs[:, 1], axis=0)
+    ws = np.exp(np.einsum("ij,ij->i", dc, dc) * (-0.5 / sigma_s**2)) if sigma_s > 0 else np.ones(len(dc))
+    g = np.array(N0 if guidance is None else guidance, dtype=np.float64)
+    x = None
+    b = float(beta)
+    for _ in range(int(iterations)):
+        dg = g.take(pairs[:, 0], axis=0) - g.take(pairs[:, 1], axis=0)
+        s = ws * _range_weight(np.einsum("ij,ij->i", dg, dg), sigma_r, range_kernel)
+        K = graph.matrix(s, 1.0)
+        x, binfo = knight_ruiz(K, x0=x, tol=tol, maxiter=200)
+        w = s * x.take(pairs[:, 0]) * x.take(pairs[:, 1])
+        # A = I + b (I - X K X)
+        A = graph.matrix(-b * w, 1.0 + b - b * x * x)
+        g_new, cinfo = cg(A, N0, g, rtol=tol, maxiter=1000)
+        g = _unit(g_new)
+        if records is not None:
+            records.append({"balance_iterations": binfo.iterations, "balance_residual": binfo.residual,
+                            "cg_iterations": cinfo.iterations})
+    return g
+
+
+def _rows(topology: Topology, B: sp.csr_matrix) -> np.ndarray:
+    """Row index of every stored entry of ``B`` (cached with the topology)."""
+    store = _CACHE.setdefault(topology, {})
+    if "ring-rows" not in store:
+        store["ring-rows"] = np.repeat(np.arange(B.shape[0]), np.diff(B.indptr))
+    return store["ring-rows"]
+
+
+def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np.ndarray:
+    """Guidance normal of every face: the mean normal of the flattest patch that holds it.
+
+    The patch of face ``j`` is ``j`` with the faces sharing a vertex with it; its spread
+    is ``1 - |sum a_k n_k| / sum a_k`` (0 when all its normals agree).  Face ``i`` takes the
+    area-weighted mean normal of the patch of least spread among the patches containing
+    ``i`` (ties: lowest face index), so a face next to a crease is guided by a patch on
+    its own side.  The idea is that of guided normal filtering (Zhang et al. 2015); the
+    spread measure is ours, simpler than their ``D * R``.
+    """
+    B = topology.face_adjacency_vertex
+    S = B @ (areas[:, None] * N)
+    total = B @ areas
+    spread = 1.0 - np.divide(np.sqrt(np.einsum("ij,ij->i", S, S)), total, out=np.zeros_like(total),
+                             where=total > 0)
+    vals = spread.take(B.indices)
+    starts = B.indptr[:-1]
+    lowest = np.minimum.reduceat(vals, starts) if len(vals) else np.zeros(0)
+    rows = _rows(topology, B)
+    at = np.flatnonzero(vals == lowest.take(rows))  # ascending: the first per row is lowest
+    first = np.ones(len(at), bool)
+    first[1:] = rows.take(at[1:]) != rows.take(at[:-1])
+    best = B.indices.take(at[first])
+    return _unit(S).take(best, axis=0)
+
+
+def vertex_update(U: np.ndarray, F: np.ndarray, normals: np.ndarray, topology: Topology,
+                  iterations: int, tangential: float = 0.0) -> np.ndarray:
+    """Move the vertices towards the target face normals (Sun et al. 2007).
+
+    ``x_i <- x_i + 1/|F_i| sum_{f in F_i} n_f (n_f . (c_f - x_i))`` over the faces around
+    vertex ``i`` with a non-zero target, ``iterations`` times; returns a new array.
+    With ``tangential = t > 0`` each step also moves ``x_i`` by ``t`` times the part of
+    ``(mean of its neighbours) - x_i`` that lies in the plane normal to the area-weighted
+    mean target normal of its faces: this evens out the triangles (tangential noise) and
+    does not change the fitted shape to first order.  The move is scaled by the 8th power
+    of the length of the mean target normal around the vertex (1 where its faces agree),
+    so vertices on a crease hardly slide.
+    """
+    inc = topology.vertex_faces
+    N = normals
+    pulls = (np.einsum("ij,ij->i", N, N) > 0).astype(np.float64)
+    count = inc @ pulls
+    scale = np.divide(1.0, count, out=np.zeros_like(count), where=count > 0)[:, None]
+    M = (inc @ (N[:, :, None] * N[:, None, :]).reshape(-1, 9)).reshape(-1, 3, 3)
+    U = np.array(U, dtype=np.float64, copy=True)
+    t = float(tangential)
+    if t > 0:
+        pattern = topology.adjacency  # its data are edge ids: use the pattern only
+        adj = sp.csr_matrix((np.ones(pattern.nnz), pattern.indices, pattern.indptr), shape=pattern.shape)
+        deg = np.diff(adj.indptr).astype(np.float64)
+        inv_deg = np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0)[:, None]
+        Sv = inc @ N
+        # flatness |mean target normal| of the faces around a vertex: 1 on a plane,
+        # cos 45 deg on a right-angled crease; its 8th power keeps creases in place
+        flat = np.divide(np.sqrt(np.einsum("ij,ij->i", Sv, Sv)), count, out=np.zeros_like(count),
+                         where=count > 0)
+        weight = (t * flat**8)[:, None]
+        Nv = _unit(Sv)
+    for _ in range(int(iterations)):
+        c = (U.take(F[:, 0], axis=0) + U.take(F[:, 1], axis=0) + U.take(F[:, 2], axis=0)) / 3.0
+        b = inc @ (N * np.einsum("ij,ij->i", N, c)[:, None])
+        step = scale * (b - np.einsum("ijk,ik->ij", M, U))
+        if t > 0:
+            d = inv_deg * (adj @ U) - U
+            d -= np.einsum("ij,ij->i", d, Nv)[:, None] * Nv
+            step += weight * d
+        U = U + step
+    return U
+
+
+def mean_adjacent_distance(C: np.ndarray, edge_pairs: np.ndarray) -> float:
+    """Mean distance between the centroids of edge-adjacent faces (1 if there are none)."""
+    if len(edge_pairs) == 0:
+        return 1.0
+    d = C.take(edge_pairs[:, 0], axis=0) - C.take(edge_pairs[:, 1], axis=0)
+    value = float(np.sqrt(np.einsum("ij,ij->i", d, d)).mean())
+    return value if value > 0 else 1.0
+
+
+def feature_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: float = 30.0,
+                  smoothing: int = 2) -> float:
+    """Share of edge-adjacent face pairs whose guidance normals differ by more than ``angle``.
+
+    The face normals of ``V`` are averaged ``smoothing`` times over the vertex ring
+    (area-weighted, no range term), then :func:`guidance_normals` picks for every face
+    the flattest patch that holds it.  Across a crease the two faces take patches on
+    their own sides, so their guidance normals differ by about the dihedral angle;
+    on a smooth surface, even a noisy one, neighbouring guidance normals stay close.
+    Read on the noisy mesh alone: 0.04-0.10 on the CAD parts of the project's data,
+    0.003-0.015 on the CT bones at 0.3-0.7 noise (docs/ours-default.md).
+    """
+    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
+    B = topology.face_adjacency_vertex
+    for _ in range(int(smoothing)):
+        N = _unit(B @ (area[:, None] * N))
+    P = topology.face_adjacency_edge
+    if len(P) == 0:
+        return 0.0
+    G = guidance_normals(N, area, topology)
+    cosang = np.einsum("ij,ij->i", G.take(P[:, 0], axis=0), G.take(P[:, 1], axis=0))
+    return float(np.mean(cosang < np.cos(np.radians(angle))))
+
+
+def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
+    """Whether method ``ours`` runs the face-normal scheme for these parameters and mesh:
+    ``scheme='face-normals'``, or ``'auto'`` and :func:`feature_share` of ``V`` at least
+    ``feature_threshold``."""
+    if p["scheme"] == "auto":
+        if topology.n_faces == 0:
+            return False
+        return feature_share(V, topology.F, topology) >= float(p["feature_threshold"])
+    return p["scheme"] == "face-normals"
+
+
+def face_filter_steps(topology: Topology, V: np.ndarray, p: dict) -> Generator:
+    """The scheme of the module docstring as a generator; returns ``(U, info)``.
+
+    ``p`` holds the ``face_*`` parameters of method ``ours``.  Yields a
+    :class:`~carpal_denoise.registry.Progress` after every round.
+    """
+    F = topology.F
+    U = np.array(V, dtype=np.float64, copy=True)
+    if topology.n_faces == 0:
+        return U, {"iterations": 0, "records": [], "scheme": "face-normals"}
+    graph = FaceGraph.for_topology(topology, p["face_graph"])
+    rounds = int(p["face_rounds"])
+    records: list = []
+    for r in range(rounds):
+        N0, A, C = face_geometry(U, F)
+        s_abs = float(p["face_sigma_s"]) * mean_adjacent_distance(C, graph.edge_pairs)
+        g = filter_face_normals(graph, N0, C, iterations=int(p["face_normal_iterations"]),
+                                beta=float(p["face_beta"]), sigma_s=s_abs,
+                                sigma_r=float(p["face_sigma_r"]), range_kernel=p["face_range"],
+                                guidance=guidance_normals(N0, A, topology) if p["face_guidance"] == "patch"
+                                else None, tol=float(p["face_tol"]), records=records)
+        U = vertex_update(U, F, g, topology, int(p["face_vertex_iterations"]),
+                          tangential=float(p["face_tangential"]))
+        yield Progress((r + 1) / rounds, f"face normals: round {r + 1}/{rounds}", r + 1)
+    return U, {"iterations": rounds, "records": records, "scheme": "face-normals"}

@@ -85,7 +85,7 @@ PARAMS: tuple[Param, ...] = (
     Param("scheme", "vertices", kind="choice", choices=("vertices", "face-normals", "auto"),
           help="vertices: Algorithm 1; face-normals: the balanced filter on face normals + "
           "vertex update; auto: face-normals where the noisy mesh has creases"),
-    Param("feature_threshold", 0.03, 0.0, 1.0,
+    Param("feature_threshold", 0.02, 0.0, 1.0,
           help="auto: share of face pairs with a guidance jump > 30 deg that selects face-normals"),
     Param("face_rounds", 12, 1, 100, kind="int",
           help="face-normals: rounds of (normal filter, vertex update)"),
@@ -145,7 +145,7 @@ PRESETS: dict[str, dict] = {
         # meshes with creases (read on the noisy input): the face-normal scheme,
         # chosen on fandisk and block, seed 100 (docs/ours-default.md)
         "scheme": "auto",
-        "feature_threshold": 0.03,
+        "feature_threshold": 0.02,
         "face_rounds": 12,
         "face_normal_iterations": 1,
         "face_vertex_iterations": 2,

@@ -231,7 +231,9 @@ PRESET_CASES = [
 
 def run_case(V, F, case):
     if isinstance(case, str):
-        return denoise(V, F, preset=case)[0]
+        # Algorithm 1 itself: the face-normal scheme that `default` picks on creased
+        # meshes (a coarse noisy sphere is one) is tested in test_ours_feature.py
+        return denoise(V, F, preset=case, scheme="vertices")[0]
     return denoise(V, F, preset="paper", **case)[0]
 
 
@@ -293,7 +295,7 @@ def awkward_mesh():
 
 @pytest.mark.parametrize("params", [
     {"preset": "paper"},
-    {"preset": "default"},
+    {"preset": "default", "scheme": "vertices"},
     {"preset": "paper", "self_loops": False},
     {"preset": "paper", "rhs": "previous", "bandwidth_rule": "mean-edge", "beta": 5.0},
     {"preset": "paper", "kernel": "position-normal", "bandwidth_rule": "median"},
@@ -380,8 +382,8 @@ def test_default_denoises_and_feedback_limits_shrinkage():
     from carpal_denoise import compute_metrics
 
     e_noisy = compute_metrics(V, N, F).Eo_deg
-    U, _ = denoise(N, F, preset="default")
-    U0, _ = denoise(N, F, preset="default", feedback_rounds=0)
+    U, _ = denoise(N, F, preset="default", scheme="vertices")
+    U0, _ = denoise(N, F, preset="default", scheme="vertices", feedback_rounds=0)
     assert compute_metrics(V, U, F).Eo_deg < 0.3 * e_noisy
     radius = lambda X: np.linalg.norm(X, axis=1).mean()  # noqa: E731
     assert abs(radius(U) - 1) < abs(radius(U0) - 1)  # the residual feedback undoes shrinkage
@@ -425,10 +427,11 @@ def test_reordered_graph_is_a_renumbering():
 def test_steps_yield_inside_iterations_without_changing_the_result():
     _, N, F = noisy_sphere()
     topo = Topology(F, len(N))
-    U_ref, _ = OursSolver(topology=topo).run(N, **PRESETS["default"])
+    params = {**PRESETS["default"], "scheme": "vertices"}
+    U_ref, _ = OursSolver(topology=topo).run(N, **params)
     solver = OursSolver(topology=topo)
     solver.yield_seconds = 0.0  # yield at every opportunity
-    gen = solver.steps(N, **PRESETS["default"])
+    gen = solver.steps(N, **params)
     progress = []
     while True:
         try:

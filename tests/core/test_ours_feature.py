@@ -1,0 +1,144 @@
+"""The feature-preserving scheme of ``ours`` (method/normals.py, issue 14)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import icosphere
+
+from carpal_denoise import Topology, add_noise, get_method
+from carpal_denoise.mesh.io import read_mesh, sharp_mesh_path
+from carpal_denoise.method.balancing import knight_ruiz
+from carpal_denoise.method.normals import (
+    FaceGraph,
+    face_geometry,
+    feature_share,
+    filter_face_normals,
+    guidance_normals,
+    use_face_scheme,
+)
+
+
+@pytest.fixture(scope="module")
+def block():
+    V, F = read_mesh(sharp_mesh_path())
+    return V, F, Topology(F, len(V))
+
+
+def _crease_edges(V, F, topo, min_angle=20.0):
+    """Edge-adjacent face pairs whose clean normals meet at ``min_angle`` degrees or more."""
+    N, _, _ = face_geometry(V, F)
+    P = topo.face_adjacency_edge
+    ang = np.degrees(np.arccos(np.clip(np.einsum("ij,ij->i", N[P[:, 0]], N[P[:, 1]]), -1, 1)))
+    return P[ang >= min_angle], ang[ang >= min_angle]
+
+
+@pytest.mark.parametrize("kind", ["vertex", "edge"])
+def test_balanced_face_operator_is_symmetric_and_doubly_stochastic(block, kind):
+    V, F, topo = block
+    Vn = add_noise(V, F, 0.5, seed=3, topology=topo)
+    graph = FaceGraph(topo, kind)
+    N, _, C = face_geometry(Vn, F)
+    P = graph.pairs
+    s = np.exp(-np.einsum("ij,ij->i", N[P[:, 0]] - N[P[:, 1]], N[P[:, 0]] - N[P[:, 1]]) / 0.1)
+    K = graph.matrix(s, 1.0)
+    assert abs(K - K.T).max() == 0
+    x, info = knight_ruiz(K, tol=1e-12, maxiter=200)
+    assert info.converged
+    W = graph.matrix(s * x[P[:, 0]] * x[P[:, 1]], x * x)
+    assert abs(W - W.T).max() < 1e-15
+    np.testing.assert_allclose(np.asarray(W.sum(axis=1)).ravel(), 1.0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(W.sum(axis=0)).ravel(), 1.0, atol=1e-10)
+    # the graph is the one asked for: vertex-sharing pairs include the edge pairs
+    assert len(P) == (len(topo.face_adjacency_edge) if kind == "edge"
+                      else (topo.face_adjacency_vertex.nnz - topo.n_faces) // 2)
+
+
+def test_filter_keeps_a_constant_field_and_returns_unit_normals(block):
+    V, F, topo = block
+    graph = FaceGraph.for_topology(topo, "vertex")
+    _, _, C = face_geometry(V, F)
+    const = np.tile([0.0, 0.6, 0.8], (topo.n_faces, 1))
+    out = filter_face_normals(graph, const, C, iterations=2, beta=30.0, sigma_s=0.1, sigma_r=0.25,
+                              tol=1e-10)
+    np.testing.assert_allclose(out, const, atol=1e-8)
+    Vn = add_noise(V, F, 0.5, seed=1, topology=topo)
+    N, A, C = face_geometry(Vn, F)
+    G = filter_face_normals(graph, N, C, iterations=1, beta=30.0, sigma_s=0.1, sigma_r=0.25,
+                            guidance=guidance_normals(N, A, topo))
+    np.testing.assert_allclose(np.linalg.norm(G, axis=1), 1.0, atol=1e-12)
+
+
+def test_detector_tells_creases_from_a_smooth_surface(block):
+    V, F, topo = block
+    Vs, Fs = icosphere(4)
+    ts = Topology(Fs, len(Vs))
+    for seed in (0, 1):
+        crease = feature_share(add_noise(V, F, 0.5, seed=seed, topology=topo), F, topo)
+        smooth = feature_share(add_noise(Vs, Fs, 0.5, seed=seed, topology=ts), Fs, ts)
+        assert crease > 0.02 > smooth, (crease, smooth)
+    p = get_method("ours").resolve("default", {})
+    assert use_face_scheme(add_noise(V, F, 0.5, seed=0, topology=topo), topo, p)
+
+
+def test_default_on_a_smooth_mesh_is_the_vertex_scheme_bit_for_bit():
+    V, F = icosphere(4)
+    Vn = add_noise(V, F, 0.5, seed=2)
+    ours = get_method("ours")
+    auto = ours.run(Vn, F, preset="default").U
+    vertices = ours.run(Vn, F, preset="default", scheme="vertices").U
+    assert np.array_equal(auto, vertices)
+
+
+def test_paper_and_default_do_not_select_the_face_scheme_explicitly():
+    ours = get_method("ours")
+    assert ours.resolve("paper", {})["scheme"] == "vertices"
+    assert ours.resolve("default", {})["scheme"] == "auto"
+    assert ours.resolve("feature", {})["scheme"] == "face-normals"
+
+
+def test_default_keeps_the_creases_of_a_noisy_block_better_than_the_vertex_scheme(block):
+    V, F, topo = block
+    pairs, clean_angle = _crease_edges(V, F, topo)
+    assert len(pairs) > 100
+    ours = get_method("ours")
+    err = {}
+    for scheme in ("vertices", "auto"):
+        errs = []
+        for seed in (0, 1):
+            Vn = add_noise(V, F, 0.5, seed=seed, topology=topo)
+            U = ours.run(Vn, F, preset="default", scheme=scheme, topology=topo).U
+            N, _, _ = face_geometry(U, F)
+            ang = np.degrees(np.arccos(np.clip(
+                np.einsum("ij,ij->i", N[pairs[:, 0]], N[pairs[:, 1]]), -1, 1)))
+            errs.append(np.mean(np.abs(ang - clean_angle)))
+        err[scheme] = float(np.mean(errs))
+    # dihedral angles at the creases: the vertex scheme rounds them off
+    # (measured: 40.7 deg for the vertex scheme, 27.2 for the face scheme)
+    assert err["auto"] < 0.8 * err["vertices"], err
+    assert err["auto"] < 32.0, err
+
+
+def test_face_scheme_reports_progress_and_leaves_isolated_vertices():
+    V, F = icosphere(2)
+    V = np.vstack([V, [[5.0, 5.0, 5.0]]])
+    Vn = add_noise(V, F, 0.3, seed=0)
+    seen = []
+    res = get_method("ours").run(Vn, F, preset="feature", callback=seen.append)
+    assert res.info["scheme"] == "face-normals"
+    assert [p.iteration for p in seen if p.iteration is not None][-1] == res.info["iterations"]
+    assert np.array_equal(res.U[-1], Vn[-1])
+    assert np.isfinite(res.U).all()
+
+
+def test_face_scheme_is_rigid_invariant_and_scale_equivariant():
+    V, F = icosphere(2)
+    N = add_noise(V, F, 0.4, model="gaussian", seed=3)
+    rng = np.random.default_rng(7)
+    Q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    t = np.array([3.0, -2.0, 5.0])
+    ours = get_method("ours")
+    run = lambda X: ours.run(X, F, preset="feature", face_tol=1e-12).U  # noqa: E731
+    U = run(N)
+    np.testing.assert_allclose(run(N @ Q.T + t), U @ Q.T + t, atol=1e-7)
+    np.testing.assert_allclose(run(N * 37.5), U * 37.5, atol=1e-7 * 37.5)

@@ -42,7 +42,13 @@ from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.mesh.validate import MeshError, as_mesh
 from carpal_denoise.method.balancing import BALANCERS, BalanceInfo, balance_steps
 from carpal_denoise.method.kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, bandwidth, edge_similarity
-from carpal_denoise.method.normals import FACE_GRAPHS, FACE_RANGES, face_filter_steps, use_face_scheme
+from carpal_denoise.method.normals import (
+    FACE_GRAPHS,
+    FACE_RANGES,
+    auto_steps,
+    face_filter_steps,
+    use_face_scheme,
+)
 from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
 from carpal_denoise.registry import Method, Param, Progress
 
@@ -84,7 +90,7 @@ PARAMS: tuple[Param, ...] = (
     # extension: the feature-preserving scheme on face normals (method/normals.py)
     Param("scheme", "vertices", kind="choice", choices=("vertices", "face-normals", "auto"),
           help="vertices: Algorithm 1; face-normals: the balanced filter on face normals + "
-          "vertex update; auto: face-normals where the noisy mesh has creases"),
+          "vertex update; auto: on a noisy mesh with creases both, the whiter residual kept"),
     Param("feature_threshold", 0.02, 0.0, 1.0,
           help="auto: share of face pairs with a guidance jump > 30 deg that selects face-normals"),
     Param("face_rounds", 12, 1, 100, kind="int",
@@ -107,7 +113,7 @@ PARAMS: tuple[Param, ...] = (
           help="face-normals: guidance of the first pass, flattest patch mean or the normals"),
     Param("face_tangential", 0.2, 0.0, 1.0,
           help="face-normals: tangential relaxation per vertex step, off at creases"),
-    Param("face_tol", 1e-3, 1e-12, 1e-1, scale="log",
+    Param("face_tol", 1e-2, 1e-12, 1e-1, scale="log",
           help="face-normals: balancing and CG tolerance"),
 )
 
@@ -156,7 +162,7 @@ PRESETS: dict[str, dict] = {
         "face_graph": "vertex",
         "face_guidance": "patch",
         "face_tangential": 0.2,
-        "face_tol": 1e-3,
+        "face_tol": 1e-2,
     },
     # the face-normal scheme on every mesh, whatever the detector says
     "feature": {
@@ -289,7 +295,9 @@ class OursSolver:
         if V.shape != (self.topology.n_vertices, 3):
             raise MeshError(f"V should have shape ({self.topology.n_vertices}, 3), shape is {V.shape}")
         if p["scheme"] != "vertices" and use_face_scheme(V, self.topology, p):
-            return (yield from face_filter_steps(self.topology, V, p))  # method/normals.py
+            if p["scheme"] == "auto":  # method/normals.py: both schemes, one is kept
+                return (yield from auto_steps(self, V, params))
+            return (yield from face_filter_steps(self.topology, V, p))
         out = V.copy()
         records: list[dict] = []
         if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:

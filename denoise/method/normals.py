@@ -45,7 +45,8 @@ from carpal_denoise.method.solve import cg
 from carpal_denoise.registry import Progress
 
 __all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "face_filter_steps", "feature_share",
-           "filter_face_normals", "guidance_normals", "use_face_scheme", "vertex_update"]
+           "auto_steps", "filter_face_normals", "guidance_normals", "residual_correlation",
+           "use_face_scheme", "vertex_update"]
 
 FACE_GRAPHS = {
     "vertex": "faces sharing a vertex (the vertex ring of a face)",
@@ -314,6 +315,61 @@ def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
             return False
         return feature_share(V, topology.F, topology) >= float(p["feature_threshold"])
     return p["scheme"] == "face-normals"
+
+
+def residual_correlation(V: np.ndarray, U: np.ndarray, topology: Topology) -> float:
+    """Correlation of the normal residual between the two ends of the mesh edges.
+
+    ``r_i = (v_i - u_i) . n_i`` with ``n`` the area-weighted vertex normals of ``U``;
+    returns ``mean_edges(r_i r_j) / mean_vertices(r_i^2)``.  Noise drawn independently per
+    vertex gives about 0; shape that a filter took away with the noise (a rounded crease,
+    a flattened bump) is smooth along the surface and makes it positive.  Needs no clean
+    mesh.
+    """
+    F = topology.F
+    E = topology.edges
+    if len(E) == 0:
+        return 0.0
+    a, b, c = U.take(F[:, 0], axis=0), U.take(F[:, 1], axis=0), U.take(F[:, 2], axis=0)
+    X = np.cross(b - a, c - a)  # area-weighted face normals
+    Nv = _unit(topology.vertex_faces @ X)
+    r = np.einsum("ij,ij->i", np.asarray(V, dtype=np.float64) - U, Nv)
+    den = float(np.mean(r * r))
+    if den <= 0:
+        return 0.0
+    return float(np.mean(r.take(E[:, 0]) * r.take(E[:, 1]))) / den
+
+
+def _scaled(gen, lo: float, hi: float):
+    """Run the generator ``gen``, passing on its progress with fractions mapped into
+    ``[lo, hi]`` and no iteration numbers; returns its value."""
+    while True:
+        try:
+            prog = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        yield Progress(lo + (hi - lo) * prog.fraction, prog.message, None)
+
+
+def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
+    """``scheme='auto'`` on a mesh with creases: run both schemes, keep the one whose
+    :func:`residual_correlation` is lower; returns ``(U, info)``.
+
+    ``solver`` is the calling :class:`~carpal_denoise.method.algorithm.OursSolver`, ``params``
+    its parameters as given.  ``info["scheme"]`` names the pick and
+    ``info["residual_correlation"]`` holds both scores.
+    """
+    topology = solver.topology
+    U_v, info_v = yield from _scaled(solver.steps(V, **{**params, "scheme": "vertices"}), 0.0, 0.3)
+    U_f, info_f = yield from _scaled(face_filter_steps(topology, V, solver._params(params)), 0.3, 1.0)
+    scores = {"vertices": residual_correlation(V, U_v, topology),
+              "face-normals": residual_correlation(V, U_f, topology)}
+    pick = "face-normals" if scores["face-normals"] <= scores["vertices"] else "vertices"
+    U, info = (U_f, info_f) if pick == "face-normals" else (U_v, info_v)
+    info = {**info, "scheme": pick, "residual_correlation": scores}
+    yield Progress(1.0, f"auto: {pick} (residual correlation {scores['vertices']:.3f} vertices, "
+                   f"{scores['face-normals']:.3f} face normals)", info["iterations"])
+    return U, info
 
 
 def face_filter_steps(topology: Topology, V: np.ndarray, p: dict) -> Generator:

@@ -15,6 +15,7 @@ from carpal_denoise.method.normals import (
     feature_share,
     filter_face_normals,
     guidance_normals,
+    residual_correlation,
     use_face_scheme,
 )
 
@@ -142,3 +143,24 @@ def test_face_scheme_is_rigid_invariant_and_scale_equivariant():
     U = run(N)
     np.testing.assert_allclose(run(N @ Q.T + t), U @ Q.T + t, atol=1e-7)
     np.testing.assert_allclose(run(N * 37.5), U * 37.5, atol=1e-7 * 37.5)
+
+
+def test_residual_correlation_is_near_zero_for_noise_and_positive_for_lost_shape(block):
+    V, F, topo = block
+    Vn = add_noise(V, F, 0.5, seed=5, topology=topo)
+    assert abs(residual_correlation(Vn, V, topo)) < 0.05  # the residual is the noise itself
+    # a flattened block (the roof crease gone): the residual is shape, smooth along the surface
+    flat = V.copy()
+    flat[:, 2] -= 0.5 * np.abs(V[:, 0])
+    assert residual_correlation(Vn, flat, topo) > 0.5
+
+
+def test_auto_runs_both_schemes_on_a_creased_mesh_and_keeps_the_whiter_residual(block):
+    V, F, topo = block
+    Vn = add_noise(V, F, 0.5, seed=0, topology=topo)
+    res = get_method("ours").run(Vn, F, preset="default", topology=topo)
+    scores = res.info["residual_correlation"]
+    assert res.info["scheme"] == "face-normals"
+    assert scores["face-normals"] < scores["vertices"]
+    face = get_method("ours").run(Vn, F, preset="default", scheme="face-normals", topology=topo).U
+    assert np.array_equal(res.U, face)

@@ -19,6 +19,11 @@ for R = 1).  It restores the low frequencies that Laplacian smoothing shrinks, s
 stronger smoothing can be used; within a round, ``rhs='previous'`` chains the steps
 from ``v_r``.
 
+Extension (off in preset ``paper``): ``scheme='face-normals'`` runs the same three parts
+(kernel, balancing, implicit solve) on the face normals, then fits the vertices to them
+(``method/normals.py``); ``scheme='auto'`` (preset ``default``) does so only on a noisy
+mesh with creases, and there keeps whichever scheme leaves the whiter residual.
+
 Vertices without an edge are left in place and excluded from the system.
 
 Use :func:`denoise` for a one-shot call, :class:`OursSolver` to keep the

@@ -1,10 +1,12 @@
 """Feature-preserving scheme of method ``ours``: the balanced filter on face normals.
 
-An extension (not in the paper; off in presets ``paper`` and ``default``), selected by
-``scheme='face-normals'``.  It keeps the three parts of Algorithm 1 -- a data-adaptive
-Gaussian kernel, symmetric balancing to a doubly stochastic ``W``, an implicit solve --
-but applies them to the unit face normals on the face graph, as the two-stage
-feature-preserving filters do (filter the normals, then fit the vertices to them).
+An extension (not in the paper; off in preset ``paper``), selected by
+``scheme='face-normals'`` (preset ``feature``), or by ``scheme='auto'`` (preset
+``default``) on a noisy mesh with creases (:func:`use_face_scheme`, :func:`auto_steps`).
+It keeps the three parts of Algorithm 1 -- a data-adaptive Gaussian kernel, symmetric
+balancing to a doubly stochastic ``W``, an implicit solve -- but applies them to the unit
+face normals on the face graph, as the two-stage feature-preserving filters do (filter
+the normals, then fit the vertices to them).
 Each of ``rounds`` rounds:
 
 1. face normals ``n0``, centroids ``c`` of the current mesh;

@@ -13,6 +13,10 @@ from carpal_denoise import Topology, add_noise, get_method
 from carpal_denoise.method import algorithm
 from carpal_denoise.method.algorithm import PAPER, PRESETS, OursSolver
 
+# these tests are about the vertex scheme (Algorithm 1); the coarse test spheres read as
+# creased to scheme="auto", which would take the face-normal path (test_ours_feature.py)
+DEFAULT = {**PRESETS["default"], "scheme": "vertices"}
+
 
 def noisy_sphere(sub=3, level=0.5, seed=4):
     V, F = icosphere(sub)
@@ -55,7 +59,7 @@ def test_motion_tol_does_not_stall_many_small_steps():
 
 def test_kernel_tol_reuses_the_operators_until_the_mesh_moved():
     _, N, F = noisy_sphere()
-    params = {**PRESETS["default"], "warm_start": False}
+    params = {**DEFAULT, "warm_start": False}
     solver = OursSolver(F, len(N))
     U_every, info_every = solver.run(N, **{**params, "kernel_tol": None})
     U_never, info_never = solver.run(N, **{**params, "kernel_tol": 10.0})
@@ -76,7 +80,7 @@ def test_kernel_tol_reuses_the_operators_until_the_mesh_moved():
 def test_warm_start_only_for_the_same_input_and_kernel():
     _, N, F = noisy_sphere()
     solver = OursSolver(F, len(N))
-    params = PRESETS["default"]
+    params = DEFAULT
     U1, info1 = solver.run(N, **params)
     U2, info2 = solver.run(N, **{**params, "beta": 3.0})  # beta is not in the first kernel
     cold = info1["records"][0]["sinkhorn_matvecs"]
@@ -98,7 +102,7 @@ def test_warm_start_only_for_the_same_input_and_kernel():
 def test_center_makes_loose_balancing_translation_equivariant():
     _, N, F = noisy_sphere()
     t = np.array([300.0, -200.0, 500.0])
-    loose = {**PRESETS["default"], "sinkhorn_tol": 1e-4}
+    loose = {**DEFAULT, "sinkhorn_tol": 1e-4}
     solver = OursSolver(F, len(N))
     for center, bound in ((True, 1e-9), (False, None)):
         U = solver.run(N, **{**loose, "center": center})[0]
@@ -114,17 +118,17 @@ def test_registry_reuses_one_solver_per_topology_and_concurrent_runs_get_their_o
     _, N, F = noisy_sphere(sub=2)
     topo = Topology(F, len(N))
     m = get_method("ours")
-    ref = OursSolver(topology=topo).run(N, **{**PRESETS["default"], "warm_start": False})[0]
-    m.run(N, F, preset="default", topology=topo)
+    ref = OursSolver(topology=topo).run(N, **{**DEFAULT, "warm_start": False})[0]
+    m.run(N, F, preset="default", topology=topo, scheme="vertices")
     pool = algorithm._POOL[topo]
     assert len(pool) == 1
     solver = pool[0]
-    res = m.run(N, F, preset="default", topology=topo, warm_start=False)
+    res = m.run(N, F, preset="default", topology=topo, warm_start=False, scheme="vertices")
     assert algorithm._POOL[topo] == [solver]  # taken and given back, not rebuilt
     np.testing.assert_array_equal(res.U, ref)
     # two generators at once: the second gets a new solver; both give the right answer
-    g1 = m.steps(N, F, preset="default", topology=topo, warm_start=False)
-    g2 = m.steps(N, F, preset="default", topology=topo, warm_start=False)
+    g1 = m.steps(N, F, preset="default", topology=topo, warm_start=False, scheme="vertices")
+    g2 = m.steps(N, F, preset="default", topology=topo, warm_start=False, scheme="vertices")
     next(g1)
     next(g2)
     assert algorithm._POOL[topo] == []
@@ -140,7 +144,7 @@ def test_registry_reuses_one_solver_per_topology_and_concurrent_runs_get_their_o
         np.testing.assert_array_equal(U, ref)
     assert len(algorithm._POOL[topo]) == 2
     # a closed (cancelled) run gives its solver back too
-    g3 = m.steps(N, F, preset="default", topology=topo)
+    g3 = m.steps(N, F, preset="default", topology=topo, scheme="vertices")
     next(g3)
     assert len(algorithm._POOL[topo]) == 1
     g3.close()
@@ -171,7 +175,7 @@ def test_progress_carries_intermediate_estimates(monkeypatch):
 
 
 def _progress(m, N, F):
-    gen = m.steps(N, F, preset="default")
+    gen = m.steps(N, F, preset="default", scheme="vertices")
     out = []
     while True:
         try:

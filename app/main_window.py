@@ -524,6 +524,9 @@ class MainWindow(QMainWindow):
         for s in st.enabled_slots():
             if s.key in st.results and st.results[s.key].measured:
                 self.table_model.set_draws(s.key, st.results[s.key].rows)
+        shown = [s for s in st.enabled_slots() if s.key in keys]
+        self.color_panel.set_methods([(s.key, s.title()) for s in shown if s.key != "noisy"]
+                                     + [(s.key, s.title()) for s in shown if s.key == "noisy"])
         self._recolor(render=False)
 
     def _noise_edited(self, noise: NoiseSettings) -> None:
@@ -734,8 +737,16 @@ class MainWindow(QMainWindow):
         st.color_mode = self.color_panel.mode_key()
         st.cmap = self.color_panel.cmap.currentText()
         st.clim = self.color_panel.user_clim()
+        st.diff_pair = self.color_panel.pair()
         if st.mesh is None:
             return False
+        plain = ["clean"]
+        if st.color_mode == "difference":
+            diff = st.difference()
+            pair = st.diff_pair if diff is not None else ()
+            for k in pair:
+                self.grid.update_view(k, difference=diff)
+            plain = [k for k in self.grid.keys if k not in pair]
         if st.clim is not None:
             clim = st.clim
         else:
@@ -745,7 +756,8 @@ class MainWindow(QMainWindow):
         changed = clim != self._clim_shown
         self._clim_shown = clim
         self.color_panel.show_clim(clim)
-        self.grid.apply_coloring(st.color_mode, clim, st.cmap, COLOR_MODES[st.color_mode] or "")
+        self.grid.apply_coloring(st.color_mode, clim, st.cmap, COLOR_MODES[st.color_mode] or "",
+                                 plain=plain)
         if render:
             self._schedule_render()
         return changed

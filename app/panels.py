@@ -438,6 +438,56 @@ class ColorPanel(QGroupBox):
             s.valueChanged.connect(self._range_edited)
             rng.addWidget(s)
         form.addRow("min / max", rng)
+        # The two methods the *difference* colouring compares (shown in that mode only).
+        self.diff_a = QComboBox(self)
+        self.diff_b = QComboBox(self)
+        diff = QHBoxLayout()
+        for c in (self.diff_a, self.diff_b):
+            c.currentIndexChanged.connect(self._pair_edited)
+            diff.addWidget(c)
+        self.diff_row = QWidget(self)
+        self.diff_row.setLayout(diff)
+        diff.setContentsMargins(0, 0, 0, 0)
+        form.addRow("compare", self.diff_row)
+        self._form = form
+        self.mode.currentIndexChanged.connect(self._show_pair_row)
+        self._show_pair_row()
+
+    def _show_pair_row(self, *_):
+        form_visible = self.mode_key() == "difference"
+        self._form.setRowVisible(self.diff_row, form_visible)
+
+    def _pair_edited(self, *_):
+        if self.mode_key() == "difference":
+            self.changed.emit()
+
+    def set_methods(self, items) -> None:
+        """Offer ``items`` (``[(slot key, title)]``) to compare; keeps the choice when offered."""
+        items = list(items)
+        keys = [k for k, _ in items]
+        old = self.pair()
+        for i, c in enumerate((self.diff_a, self.diff_b)):
+            c.blockSignals(True)
+            c.clear()
+            for key, title in items:
+                c.addItem(title, key)
+            want = old[i] if old and old[i] in keys else keys[min(i, len(keys) - 1)] if keys else None
+            if want is not None:
+                c.setCurrentIndex(keys.index(want))
+            c.blockSignals(False)
+
+    def pair(self) -> tuple[str, str] | None:
+        """The two slot keys compared, or ``None`` when none are offered."""
+        a, b = self.diff_a.currentData(), self.diff_b.currentData()
+        return (a, b) if a is not None and b is not None else None
+
+    def set_pair(self, a: str, b: str) -> None:
+        """Compare slots ``a`` and ``b`` (both must be offered)."""
+        for c, key in ((self.diff_a, a), (self.diff_b, b)):
+            i = c.findData(key)
+            if i < 0:
+                raise KeyError(key)
+            c.setCurrentIndex(i)
 
     def mode_key(self) -> str:
         return self.mode.currentData()

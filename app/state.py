@@ -55,10 +55,11 @@ COLOR_MODES = {
     "angle": "angle error (deg)",
     "distance": "distance to clean",
     "displacement": "displacement from the input (no ground truth)",
+    "difference": "distance between two methods' outputs",
 }
 #: Colourings available with a clean mesh, and for a real scan (no ground truth).
-TRUTH_MODES = ("shaded", "angle", "distance")
-SCAN_MODES = ("shaded", "displacement")
+TRUTH_MODES = ("shaded", "angle", "distance", "difference")
+SCAN_MODES = ("shaded", "displacement", "difference")
 #: Largest automatic range of the angle colouring: beyond 90 degrees a face is flipped.
 ANGLE_CAP = 90.0
 #: Perceptually uniform colormaps offered for the error colouring.
@@ -523,6 +524,7 @@ class ViewerState:
         self.clim: tuple[float, float] | None = None  # None: automatic
         self.scan = False  # a real scan: no clean mesh, no injected noise
         self.draws: NoiseDraws | None = None  # the noise draws of ``case``
+        self.diff_pair: tuple[str, str] | None = None  # the two slots of the difference colouring
 
     # ------------------------------------------------------------- queries
     def slot(self, key: str) -> Slot:
@@ -575,6 +577,8 @@ class ViewerState:
         """Per-face angles or per-vertex distances of a view in the current colour mode."""
         if self.color_mode == "shaded":
             return None
+        if self.color_mode == "difference":
+            return self.difference() if self.diff_pair and key in self.diff_pair else None
         if key == "clean":
             if self.mesh is None:
                 return None
@@ -587,6 +591,18 @@ class ViewerState:
         if res is None:
             return None
         return res.angle if self.color_mode == "angle" else res.distance
+
+    def difference(self) -> np.ndarray | None:
+        """Per-vertex distance between the outputs of the two slots of :attr:`diff_pair`.
+
+        ``None`` until both have a result (or when no pair is chosen).
+        """
+        if not self.diff_pair:
+            return None
+        a, b = (self.results.get(k) for k in self.diff_pair)
+        if a is None or b is None:
+            return None
+        return vertex_distance(a.result.U, b.result.U)
 
     def auto_clim(self) -> tuple[float, float]:
         """One range for all views: 0 to the median of the method views' 95th percentiles.

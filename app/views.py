@@ -44,7 +44,7 @@ FIT_MARGIN = 0.10
 #: Points used to measure the mesh's extent on screen when fitting the camera.
 FIT_POINTS = 20_000
 # Array names on every view's PolyData.
-ANGLE, DISTANCE = "angle_deg", "distance"
+ANGLE, DISTANCE, DIFFERENCE = "angle_deg", "distance", "difference"
 #: Views of a mesh with more faces are drawn from a coarse proxy while the camera moves
 #: (software rendering draws about 3M triangles a second); the full mesh is drawn again
 #: SETTLE_MS after the last movement.
@@ -159,6 +159,7 @@ class ComparisonGrid(QWidget):
         self.bar_title: vtkTextActor | None = None
         self._bar_fonts: list = []
         self.mode = "shaded"
+        self._plain: tuple = ("clean",)  # views drawn shaded in every colouring
         self.wireframe = False
         self.parallel = False
         self._faces: np.ndarray | None = None
@@ -281,7 +282,7 @@ class ComparisonGrid(QWidget):
             self._principal_view()
         self._saved_camera = None
         self._apply_style()
-        self.apply_coloring(self.mode, self.lut.scalar_range, None, "")
+        self.apply_coloring(self.mode, self.lut.scalar_range, None, "", plain=self._plain)
 
     def _add_bar_strip(self, mapper) -> None:
         """Shrink the views to make room for a strip along the bottom with the scalar bar.
@@ -347,8 +348,9 @@ class ComparisonGrid(QWidget):
         return w / h if w > 10 and h > 10 else 16 / 9
 
     # ---------------------------------------------------------------- content
-    def update_view(self, key: str, *, U=None, angle=None, distance=None, title=None) -> None:
-        """Replace a view's vertices, error arrays or title (no render)."""
+    def update_view(self, key: str, *, U=None, angle=None, distance=None, title=None,
+                    difference=None) -> None:
+        """Replace a view's vertices, error arrays, difference array or title (no render)."""
         if key not in self.meshes:
             return
         mesh = self.meshes[key]
@@ -358,6 +360,8 @@ class ComparisonGrid(QWidget):
             mesh.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)
         if distance is not None:
             mesh.point_data[DISTANCE] = np.asarray(distance, dtype=np.float64)
+        if difference is not None:
+            mesh.point_data[DIFFERENCE] = np.asarray(difference, dtype=np.float64)
         if title is not None:
             self.titles[key].SetInput(title)
         proxy = self.proxies.get(key)
@@ -369,6 +373,8 @@ class ComparisonGrid(QWidget):
                 proxy.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)[source]
             if distance is not None:
                 proxy.point_data[DISTANCE] = proxy_points(distance, cluster, counts)
+            if difference is not None:
+                proxy.point_data[DIFFERENCE] = proxy_points(difference, cluster, counts)
 
     # ---------------------------------------------------------------- level of detail
     def begin_interaction(self) -> None:
@@ -393,8 +399,15 @@ class ComparisonGrid(QWidget):
             self.proxy_actors[key].SetVisibility(False)
         self.render()
 
-    def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str) -> None:
-        """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``."""
+    def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str, *,
+                       plain=("clean",)) -> None:
+        """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``.
+
+        The views in ``plain`` are drawn shaded whatever the mode: the clean reference
+        (its error is 0 everywhere, a flat silhouette in one colour) and, in the
+        *difference* colouring, every view but the two compared.
+        """
+        self._plain = tuple(plain)
         self.mode = mode
         if cmap is not None and cmap != self._cmap:
             self.lut.apply_cmap(cmap, n_values=256)
@@ -402,15 +415,19 @@ class ComparisonGrid(QWidget):
         lo, hi = float(clim[0]), float(clim[1])
         self.lut.scalar_range = (lo, hi if hi > lo else lo + 1e-12)
         colored = COLOR_MODES.get(mode) is not None
-        for actor in list(self.actors.values()) + list(self.proxy_actors.values()):
+        pairs = list(self.actors.items()) + list(self.proxy_actors.items())
+        for key, actor in pairs:
             m = actor.mapper
-            m.SetScalarVisibility(colored)
+            m.SetScalarVisibility(colored and key not in self._plain)
             if mode == "angle":
                 m.SetScalarModeToUseCellFieldData()
                 m.SelectColorArray(ANGLE)
             elif mode in ("distance", "displacement"):
                 m.SetScalarModeToUsePointFieldData()
                 m.SelectColorArray(DISTANCE)
+            elif mode == "difference":
+                m.SetScalarModeToUsePointFieldData()
+                m.SelectColorArray(DIFFERENCE)
         if self.scalar_bar is not None:
             self.scalar_bar.SetVisibility(colored)
             self.bar_title.SetVisibility(colored)

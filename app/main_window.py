@@ -14,7 +14,6 @@ import os
 import sys
 import tempfile
 import time
-import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,35 +37,22 @@ from carpal_denoise.mesh.io import READ_FORMATS, WRITE_FORMATS, default_mesh_pat
 from carpal_denoise.mesh.validate import MeshError
 
 from . import export
+from .controller import DEBOUNCE_MS, Controller
 from .panels import ColorPanel, MethodPanel, NoisePanel, ReportPanel
 from .state import (
     COLOR_MODES,
-    MAX_DRAWS,
     SCAN_MODES,
     TRUTH_MODES,
-    DrawRow,
     NoiseSettings,
-    SlotResult,
     ViewerState,
-    make_scan_case,
     parse_method_spec,
 )
 from .table import COLUMNS, MetricTable, MetricTableModel
 from .views import STANDARD_VIEWS, ComparisonGrid
-from .workers import (
-    JobRunner,
-    load_job,
-    noise_job,
-    report_job,
-    slot_args,
-    slot_job,
-    tune_job,
-)
+from .workers import JobRunner
 
-__all__ = ["MainWindow", "ViewerOptions"]
+__all__ = ["DEBOUNCE_MS", "MainWindow", "ViewerOptions"]
 
-#: Pause after the last slider movement before a run starts (coalesces drags).
-DEBOUNCE_MS = 25
 #: Least interval between progress-bar updates.
 PROGRESS_MS = 100
 RECENT_MAX = 8
@@ -91,6 +77,25 @@ class ViewerOptions:
     size: tuple[int, int] = (1600, 1000)
     quit_after_first_frame: bool = False
     scan: bool = False  # MESH is a real noisy scan (no ground truth)
+
+
+class _QtTimer:
+    """A single-shot ``QTimer`` as the controller's :class:`~carpal_denoise.app.controller.Timer`."""
+
+    def __init__(self, parent, msecs: int, callback):
+        self.timer = QTimer(parent)
+        self.timer.setSingleShot(True)
+        self.timer.setInterval(msecs)
+        self.timer.timeout.connect(callback)
+
+    def start(self) -> None:
+        self.timer.start()
+
+    def stop(self) -> None:
+        self.timer.stop()
+
+    def is_active(self) -> bool:
+        return self.timer.isActive()
 
 
 class MainWindow(QMainWindow):
@@ -146,17 +151,10 @@ class MainWindow(QMainWindow):
         self._exported = False
         self._first_frame_done = False
         self._fractions: dict[str, float] = {}
-        self._pending: set[str] = set()
-        self._tuning: set[str] = set()  # slots rerun for a parameter edit
-        self._drawn: set[str] = set()  # slots whose preview is on screen
         self._auto_clim: tuple[float, float] | None = None
         self._clim_shown: tuple[float, float] | None = None
-        self._noise_pending = False
         self._t_start = time.perf_counter()
-        self._load_as_scan = False
-        self._session_check: list[dict] | None = None
         self.figure_process = None  # QProcess of the Figures menu
-        self.tuned_results: dict = {}  # slot key -> TuneResult applied
         from carpal_denoise.experiments.tune import DEFAULT_BUDGET
 
         self.tune_budget = DEFAULT_BUDGET
@@ -173,9 +171,15 @@ class MainWindow(QMainWindow):
         self.setAcceptDrops(True)
         self.resize(*self.options.size)
         self.runner = JobRunner(self)
-        self.runner.returned.connect(self._job_returned)
-        self.runner.failed.connect(self._job_failed)
-        self.runner.progressed.connect(self._job_progressed)
+        # The run flow (scheduling, debounce, supersede, tuning, sessions, undo) has no Qt:
+        # the window forwards the jobs' reports to it and draws what its events say.
+        self.controller = Controller(self.state, self.runner,
+                                     make_timer=lambda ms, cb: _QtTimer(self, ms, cb))
+        for sig, handler in ((self.runner.returned, self.controller.job_returned),
+                             (self.runner.failed, self.controller.job_failed),
+                             (self.runner.progressed, self.controller.job_progressed)):
+            sig.connect(handler)
+            sig.connect(lambda *_: self._update_progress())
         self.runner.idle.connect(self._update_progress)
 
         self.grid = ComparisonGrid(self)
@@ -188,10 +192,7 @@ class MainWindow(QMainWindow):
             for dock in (self.controls_dock, self.table_dock, self.report_dock):
                 dock.hide()
             self.view_toolbar.hide()
-        self._debounce = QTimer(self)
-        self._debounce.setSingleShot(True)
-        self._debounce.setInterval(DEBOUNCE_MS)
-        self._debounce.timeout.connect(self._run_pending)
+        self._connect_controller()
         self._render_timer = QTimer(self)
         self._render_timer.setSingleShot(True)
         self._render_timer.setInterval(0)
@@ -314,6 +315,13 @@ class MainWindow(QMainWindow):
         m.addSeparator()
         self._action(m, "&Quit", self.close, QKeySequence.StandardKey.Quit)
 
+        e = bar.addMenu("&Edit")
+        self.undo_action = self._action(e, "&Undo", self.undo, QKeySequence.StandardKey.Undo)
+        self.redo_action = self._action(e, "&Redo", self.redo, "Ctrl+Shift+Z")
+        self.undo_action.setEnabled(False)
+        self.redo_action.setEnabled(False)
+        self.edit_menu = e
+
         v = bar.addMenu("&View")
         tb = self.addToolBar("View")
         tb.setObjectName("view-toolbar")
@@ -390,10 +398,7 @@ class MainWindow(QMainWindow):
         """
         if self._closing:
             return
-        self._load_as_scan = bool(scan)
-        self.status_label.setText(f"reading {path or default_mesh_path().name}…")
-        self.runner.cancel_all()
-        self.runner.start("load", load_job, path, priority=100)
+        self.controller.open_mesh(path, scan=scan)
         self._update_progress()
 
     def _refresh_recent(self) -> None:
@@ -434,30 +439,47 @@ class MainWindow(QMainWindow):
         return None
 
     # ================================================================== runs
-    def _job_returned(self, key: str, value) -> None:
-        if self._closing:
-            return
-        if key == "load":
-            self._mesh_loaded(value)
-        elif key == "noise":
-            self._case_ready(value)
-        elif key.startswith("slot:"):
-            self._slot_done(key[5:], value)
-        elif key.startswith("tune:"):
-            self._tune_done(key[5:], value)
-        elif key == "report":
-            mesh, report = value
-            if self.state.mesh is not None and self.state.mesh.F is mesh.F:
-                self.state.mesh = self.state.mesh.with_report(report)
-                self.report_panel.show_report(mesh.model, report.lines())
-        self._update_progress()
+    def _connect_controller(self) -> None:
+        """Draw what the controller reports (its events, psygnal signals)."""
+        c = self.controller
+        c.loading.connect(self._on_loading)
+        c.mesh_loaded.connect(self._mesh_loaded)
+        c.report_ready.connect(lambda m: self.report_panel.show_report(m.model, m.report.lines()))
+        c.noise_started.connect(self._noise_started)
+        c.case_ready.connect(self._case_ready)
+        c.slot_started.connect(self._slot_started)
+        c.slot_drawn.connect(self._slot_drawn)
+        c.slot_finished.connect(self._slot_done)
+        c.draw_measured.connect(lambda d: self.table_model.add_draw(d.key, d.row))
+        c.progress.connect(self._progressed)
+        # c.estimate(key, vertices): a running slot's intermediate surface, for the window to draw
+        c.all_finished.connect(self._all_finished)
+        c.failed.connect(self._job_failed)
+        c.cancelled.connect(self._cancelled)
+        c.tune_started.connect(self._tune_started)
+        c.tuned.connect(self._tune_done)
+        c.tune_stopped.connect(lambda k, text: self.method_panels[k].show_tuned(text))
+        c.slots_changed.connect(self._slots_changed)
+        c.settings_restored.connect(self._settings_restored)
+        c.session_checked.connect(self._session_checked)
+        c.history_changed.connect(self._update_edit_menu)
+
+    def _on_loading(self, path) -> None:
+        self.status_label.setText(f"reading {path or default_mesh_path().name}…")
+
+    @property
+    def tuned_results(self) -> dict:
+        """Slot key -> the TuneResult applied to it."""
+        return self.controller.tuned_results
+
+    def _start_slot(self, key: str, priority: int = 0, *, tuning: bool = False) -> None:
+        self.controller.start_slot(key, priority, tuning=tuning)
 
     def _job_failed(self, key: str, message: str) -> None:
         if self._closing:
             return
         if key.startswith("tune:"):
             k = key[5:]
-            self.method_panels[k].show_tuned("tuning failed")
             message = f"tuning {self.state.slot(k).title()} failed: {message}"
         elif key.startswith("slot:"):
             k = key[5:]
@@ -470,22 +492,14 @@ class MainWindow(QMainWindow):
         self._update_progress()
         self.show_error(message)
 
-    def _job_progressed(self, key: str, progress) -> None:
-        if isinstance(progress, SlotResult):  # the method is done, metrics follow
-            self._slot_drawn(key[5:], progress)
-            return
-        if isinstance(progress, DrawRow):  # one more noise draw measured
-            if self.state.slot(progress.key).enabled:
-                self.table_model.add_draw(progress.key, progress.row)
-            return
-        self._fractions[key] = float(progress.fraction)
+    def _progressed(self, key: str, fraction: float) -> None:
+        self._fractions[key] = fraction
         if not self._progress_timer.isActive():
             # QProgressBar repaints synchronously on setValue: at most 10 updates a second
             self._progress_timer.start()
 
     def _mesh_loaded(self, mesh) -> None:
-        scan = self._load_as_scan
-        self.state.set_mesh(mesh, scan=scan)
+        scan = self.state.scan
         self._apply_scan_mode(scan)
         if mesh.path is not None:
             self._remember(mesh.path)
@@ -494,7 +508,6 @@ class MainWindow(QMainWindow):
             self.report_panel.show_report(mesh.model, mesh.report.lines())
         else:  # a big mesh: shown first, its report follows from a worker
             self.report_panel.show_report(mesh.model, ["computing the report…"])
-            self.runner.start("report", report_job, mesh, priority=-100)
         self.status_label.setText(f"{mesh.model}: {len(mesh.V)} vertices, {len(mesh.F)} faces")
         self._rebuild_views()
         self.grid.render()
@@ -505,7 +518,6 @@ class MainWindow(QMainWindow):
                 print(f"first-frame {time.perf_counter() - self._t_start:.3f}", flush=True)
                 QTimer.singleShot(0, self.close)
         self.mesh_loaded.emit()
-        self._start_noise()
 
     def _rebuild_views(self) -> None:
         """Lay out one view per enabled slot (after a load or an enable/disable)."""
@@ -527,28 +539,17 @@ class MainWindow(QMainWindow):
         shown = [s for s in st.enabled_slots() if s.key in keys]
         self.color_panel.set_methods([(s.key, s.title()) for s in shown if s.key != "noisy"]
                                      + [(s.key, s.title()) for s in shown if s.key == "noisy"])
-        self._recolor(render=False)
+        self._recolor(render=False, record=False)
 
     def _noise_edited(self, noise: NoiseSettings) -> None:
-        self._noise_pending = True
-        self.runner.cancel_all("slot:")
-        self._debounce.start()
+        self.controller.edit_noise(noise)
 
-    def _start_noise(self) -> None:
+    def _noise_started(self) -> None:
         st = self.state
-        if st.mesh is None:
-            return
         self._exported = False
-        self.runner.cancel_all("slot:")
         self.table_model.clear_result()
-        self.runner.cancel_all("tune:")  # a search on the old input would be stale
-        if st.scan:  # the scan is the input: nothing to compute
-            self._case_ready(make_scan_case(st.mesh))
-            return
-        st.set_noise(self.noise_panel.noise())
         for k in st.view_keys()[1:]:
             self.grid.update_view(k, title=st.view_title(k))
-        self.runner.start("noise", noise_job, st.mesh, st.noise, priority=100)
 
     def _apply_scan_mode(self, scan: bool) -> None:
         """Switch the controls between a clean mesh with noise and a real scan."""
@@ -567,115 +568,96 @@ class MainWindow(QMainWindow):
                 if scan else panel.tune_button.toolTip())
 
     def _case_ready(self, case) -> None:
-        self.state.set_case(case)
         self.table_model.set_expected(len(self.state.draws))
         for s in self.state.enabled_slots():
             self.grid.update_view(s.key, U=case.noisy)
         self._schedule_render()
-        self.run_all()
 
     def run_all(self) -> None:
         """(Re)start every enabled slot on the current case."""
-        if self.state.case is None:
-            self._start_noise()
-            return
-        for i, s in enumerate(self.state.enabled_slots()):
-            self._start_slot(s.key, priority=-i)
+        self.controller.run_all()
 
-    def _start_slot(self, key: str, priority: int = 0, *, tuning: bool = False) -> None:
-        st = self.state
-        slot = st.slot(key)
-        if tuning:  # keep the colour range while the user tunes
-            self._tuning.add(key)
-        else:
-            self._tuning.discard(key)
-        self._drawn.discard(key)
-        st.invalidate(key)
+    def _slot_started(self, key: str) -> None:
         self._exported = False
         self.table_model.clear_result(key)
-        self.grid.update_view(key, title=st.view_title(key))
+        self.grid.update_view(key, title=self.state.view_title(key))
         self._fractions[f"slot:{key}"] = 0.0
-        self.runner.start(f"slot:{key}", slot_job, *slot_args(slot, st.case, st.draws),
-                          priority=priority)
         self._update_progress()
 
     def _slot_drawn(self, key: str, res) -> None:
         """Show a finished run's surface before its metrics arrive."""
         st = self.state
-        if not st.slot(key).enabled or st.case is None:
-            return
-        st.results[key] = res
         self.grid.update_view(key, U=res.result.U, angle=res.angle, distance=res.distance,
                               title=st.view_title(key))
-        tuning = key in self._tuning
-        changed = self._recolor(render=False, rescale=not tuning)
+        tuning = self.controller.is_tuning(key)
+        changed = self._recolor(render=False, rescale=not tuning, record=False)
         self.grid.render([key] if tuning and not changed else None)
-        self._drawn.add(key)
         self.slot_drawn.emit(key)
 
     def _slot_done(self, key: str, res) -> None:
         st = self.state
-        if not st.slot(key).enabled or st.case is None:
-            return
-        if key not in self._drawn:
-            self._slot_drawn(key, res)
-        self._drawn.discard(key)
-        st.results[key] = res
         self.table_model.set_draws(key, res.rows)
         if st.scan:  # the title shows Q, known only now
             self.grid.update_view(key, title=st.view_title(key))
             self._schedule_render()
         self.slot_finished.emit(key)
-        if st.finished():
-            self._update_progress()
-            self.status_label.setText("all methods finished")
-            self._check_session()
-            self.all_finished.emit()
-            self._script_exports()
+
+    def _all_finished(self) -> None:
+        self._update_progress()
+        self.status_label.setText("all methods finished")
+        self.all_finished.emit()
+        self._script_exports()
 
     def _slot_edited(self, key: str) -> None:
         self.table_model.set_label(key, self.state.slot(key).method, self.state.slot(key).preset)
-        if self._debounce.isActive() or self._noise_pending or self.state.case is None:
-            # within a drag: the run starts when the slider rests for DEBOUNCE_MS
-            self.runner.cancel(f"slot:{key}")
-            self._pending.add(key)
-        else:  # first change after a rest: start at once (superseding any stale run)
-            self._start_slot(key, priority=50, tuning=True)
-        self._debounce.start()
-
-    def _run_pending(self) -> None:
-        if self._closing:
-            return
-        if self._noise_pending:
-            self._noise_pending = False
-            self._pending.clear()
-            self._start_noise()
-            return
-        if self.state.case is None:
-            self._pending.clear()
-            return
-        for key in sorted(self._pending):
-            if self.state.slot(key).enabled:
-                self._start_slot(key, priority=50, tuning=True)
-        self._pending.clear()
+        self.controller.edit_slot(key)
 
     def _slot_toggled(self, key: str, on: bool) -> None:
-        self.state.slot(key).enabled = on
-        if not on:
-            self.runner.cancel(f"slot:{key}")
-            self.state.invalidate(key)
+        self.controller.set_enabled(key, on)
+        if not on and self.state.finished() and self.state.case is not None:
+            self.all_finished.emit()
+
+    def _slots_changed(self) -> None:
+        for slot in self.state.slots:
+            if slot.key not in self.method_panels:
+                self._add_panel(slot)
         self._rebuild_views()
         self.grid.render()
-        if on and self.state.case is not None:
-            self._start_slot(key, priority=50)
-        elif self.state.finished() and self.state.case is not None:
-            self.all_finished.emit()
+
+    def _settings_restored(self) -> None:
+        """Show the settings undo, redo or a session put back (without new edits)."""
+        st, c = self.state, self.controller
+        self.noise_panel.set_noise(c.noise)
+        for slot in st.slots:
+            panel = self.method_panels.get(slot.key) or self._add_panel(slot)
+            panel.blockSignals(True)
+            panel.setChecked(slot.enabled)
+            panel.blockSignals(False)
+            panel.refresh()
+            self.table_model.set_label(slot.key, slot.method, slot.preset)
+        self.color_panel.set_state(st.color_mode, st.cmap, st.clim, st.diff_pair)
+        self._recolor(record=False)
+
+    def undo(self) -> None:
+        """Take back the last change of noise, methods, parameters or colouring."""
+        self.controller.undo()
+
+    def redo(self) -> None:
+        self.controller.redo()
+
+    def _update_edit_menu(self) -> None:
+        u, r = self.controller.undo_text(), self.controller.redo_text()
+        self.undo_action.setText(f"&Undo {u}" if u else "&Undo")
+        self.undo_action.setEnabled(u is not None)
+        self.redo_action.setText(f"&Redo {r}" if r else "&Redo")
+        self.redo_action.setEnabled(r is not None)
 
     def cancel(self) -> None:
         """Stop every running job; unfinished views keep the noisy mesh."""
-        live = self.runner.live_keys()
-        self.runner.cancel_all()
+        self.controller.cancel()
         self.stop_figures()
+
+    def _cancelled(self, live: list) -> None:
         for key in live:
             if key.startswith("tune:"):
                 self.method_panels[key[5:]].show_tuned("tuning stopped")
@@ -727,17 +709,20 @@ class MainWindow(QMainWindow):
         bar.update()
 
     # ================================================================== colouring
-    def _recolor(self, *_, render: bool = True, rescale: bool = True) -> bool:
+    def _recolor(self, *_, render: bool = True, rescale: bool = True, record: bool = True) -> bool:
         """Apply the colouring; return whether the colour range changed.
 
         With ``rescale=False`` an automatic range keeps its last value (while tuning,
-        so colours stay comparable and only the edited view needs a redraw).
+        so colours stay comparable and only the edited view needs a redraw).  With
+        ``record`` a change of the colouring is an undo step.
         """
         st = self.state
-        st.color_mode = self.color_panel.mode_key()
-        st.cmap = self.color_panel.cmap.currentText()
-        st.clim = self.color_panel.user_clim()
-        st.diff_pair = self.color_panel.pair()
+        panel = self.color_panel
+        coloring = (panel.mode_key(), panel.cmap.currentText(), panel.user_clim(), panel.pair())
+        if record:
+            self.controller.set_coloring(*coloring)
+        else:
+            st.color_mode, st.cmap, st.clim, st.diff_pair = coloring
         if st.mesh is None:
             return False
         plain = ["clean"]
@@ -778,53 +763,31 @@ class MainWindow(QMainWindow):
         (the same clean mesh and noise, another seed), then sets the values found on
         the sliders, shows them under the panel and reruns the slot.
         """
-        job = f"tune:{key}"
-        if self.runner.is_live(job):
-            self.runner.cancel(job)
-            self.method_panels[key].show_tuned("tuning stopped")
-            self._update_progress()
-            return
-        st = self.state
-        if st.case is None or not st.case.has_truth:
-            self.show_error("tuning needs a clean mesh to measure Ef against"
-                            + ("; a real scan has none" if st.scan else "; nothing is loaded yet"))
-            return
-        slot = st.slot(key)
-        self._fractions[job] = 0.0
-        self.runner.start(job, tune_job, slot.method, slot.preset, st.case, int(self.tune_budget),
-                          priority=10)
-        self.method_panels[key].set_tuning(True)
-        self.status_label.setText(f"tuning {slot.title()} (at most {self.tune_budget} runs)…")
+        try:
+            self.controller.tune(key, int(self.tune_budget))
+        except MeshError as exc:
+            self.show_error(str(exc))
         self._update_progress()
+
+    def _tune_started(self, key: str) -> None:
+        self._fractions[f"tune:{key}"] = 0.0
+        self.method_panels[key].set_tuning(True)
+        self.status_label.setText(
+            f"tuning {self.state.slot(key).title()} (at most {self.tune_budget} runs)…")
 
     def _tune_done(self, key: str, result) -> None:
         panel = self.method_panels[key]
         panel.set_tuning(False)
-        panel.apply_values(result.params)
-        self.tuned_results[key] = result
+        panel.refresh()
         panel.show_tuned("tuned: " + result.describe())
         self.status_label.setText(result.describe())
         self.table_model.set_label(key, self.state.slot(key).method, self.state.slot(key).preset)
-        if self.state.slot(key).enabled and self.state.case is not None:
-            self._start_slot(key, priority=50)
         self.tuned.emit(key, result)
 
     # ================================================================== sessions
     def current_session(self):
         """A :class:`carpal_denoise.experiments.session.Session` of what is shown (every parameter value)."""
-        from carpal_denoise.experiments.session import MethodSpec, Session
-
-        st = self.state
-        if st.mesh is None or st.mesh.path is None:
-            raise MeshError("no mesh file is open: nothing to save")
-        specs = [MethodSpec(s.method, s.preset, s.values()) for s in st.enabled_slots()]
-        session = Session.for_run(st.mesh.path, methods=specs,
-                                  noise_level=None if st.scan else st.noise.level,
-                                  noise_model=st.noise.model, seed=st.noise.seed)
-        if not st.scan:
-            session.seeds = st.noise.seeds
-        session.results = [dict(r) for r in st.rows()] if st.finished() else []
-        return session
+        return self.controller.current_session()
 
     def save_session_to(self, path) -> Path:
         """Write the current session as JSON (atomically; never onto the input mesh)."""
@@ -838,62 +801,20 @@ class MainWindow(QMainWindow):
         Once every method has finished, the numbers are compared with the session's
         stored rows (:func:`carpal_denoise.experiments.session.compare_results`); a difference is shown.
         """
-        from carpal_denoise.experiments.session import load_session
-
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            s = load_session(path)
-        notes = [str(w.message) for w in caught]
-        ref = s.mesh
-        if ref.clean_path is not None:
-            raise MeshError(f"{path}: the viewer does not open a noisy mesh with a separate "
-                            "clean reference; use carpal-denoise run --session")
-        seeds = [int(x) for x in s.seeds] or [0]
-        consecutive = seeds == list(range(seeds[0], seeds[0] + len(seeds)))
-        if len(s.meshes) > 1 or len(s.noise_levels) > 1:
-            notes.append("a benchmark session: its first mesh and level are shown")
-        if not consecutive:
-            notes.append(f"seeds {', '.join(map(str, seeds))} are not consecutive: "
-                         f"seed {seeds[0]} only is shown")
-        keys = []
-        for spec in s.methods:
-            key = "noisy" if spec.name == "none" else f"{spec.name}:{spec.preset}"
-            slot = self._ensure_panel(key)
-            slot.overrides = {}
-            for name, value in spec.params.items():
-                slot.set_value(name, value)
-            keys.append(key)
-        for slot in self.state.slots:
-            slot.enabled = slot.key in keys or slot.key == "noisy"
-            panel = self.method_panels[slot.key]
-            panel.blockSignals(True)
-            panel.setChecked(slot.enabled)
-            panel.blockSignals(False)
-            panel.refresh()
+        notes = self.controller.load_session(path)
+        for panel in self.method_panels.values():
             panel.show_tuned("")
-        scan = s.noise_level is None
-        if not scan:
-            draws = min(len(seeds), MAX_DRAWS) if consecutive else 1
-            self.noise_panel.set_noise(NoiseSettings(s.noise_level, s.noise_model, s.seed, draws))
-        self._session_check = list(s.results) or None
-        self.open_mesh(ref.path, scan=scan)
         if notes:
             self.status_label.setText("; ".join(notes))
 
-    def _check_session(self) -> None:
-        if self._session_check is None:
-            return
-        from carpal_denoise.experiments.session import compare_results
-
-        stored, self._session_check = self._session_check, None
-        matched, diffs = compare_results(stored, self.state.rows())
+    def _session_checked(self, matched: int, diffs: list) -> None:
         self.session_checked.emit(matched, diffs)
         if diffs:
             self.show_error(f"the session did not reproduce {len(diffs)} value(s)\n"
                             + "\n".join(diffs[:40]))
         else:
-            self.status_label.setText(f"session reproduced: {matched} of {len(stored)} stored "
-                                      "rows give the same numbers")
+            self.status_label.setText(f"session reproduced: {matched} stored rows give the "
+                                      "same numbers")
 
     def save_session_dialog(self) -> None:
         path, _ = QFileDialog.getSaveFileName(self, "Save session", "session.json", "JSON (*.json)")
@@ -1141,7 +1062,7 @@ class MainWindow(QMainWindow):
     def closeEvent(self, event):  # noqa: N802 - Qt API
         """Stop the workers (each at its next step), wait for them, free the GL context."""
         self._closing = True
-        self._debounce.stop()
+        self.controller.close()
         self._render_timer.stop()
         self._progress_timer.stop()
         try:

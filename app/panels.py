@@ -8,6 +8,7 @@ parameter name or range is written here.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from typing import Any
 
@@ -488,6 +489,22 @@ class ColorPanel(QGroupBox):
             if i < 0:
                 raise KeyError(key)
             c.setCurrentIndex(i)
+
+    def set_state(self, mode: str, cmap: str, clim, pair) -> None:
+        """Show a colouring (undo, redo) without emitting :attr:`changed`."""
+        self.blockSignals(True)
+        try:
+            self.set_mode(mode)
+            self.cmap.setCurrentText(cmap)
+            self.auto.setChecked(clim is None)
+            if clim is not None:
+                self.show_clim(clim)
+            if pair:
+                with contextlib.suppress(KeyError):
+                    self.set_pair(*pair)
+        finally:
+            self.blockSignals(False)
+        self._show_pair_row()
 
     def mode_key(self) -> str:
         return self.mode.currentData()

@@ -12,111 +12,17 @@ import contextlib
 import inspect
 import time
 import traceback
-from collections.abc import Callable, Generator
+from collections.abc import Callable
 
 from PySide6.QtCore import QObject, QThread, QThreadPool, Signal
 from PySide6.QtCore import Slot as QtSlot
 from superqt.utils import GeneratorWorker, WorkerBase, create_worker
 
-from carpal_denoise.evaluation.pipeline import Case
 from carpal_denoise.mesh.validate import MeshError
-from carpal_denoise.registry import Progress, get_method
 
-from .state import (
-    DrawRow,
-    MeshData,
-    NoiseDraws,
-    NoiseSettings,
-    Slot,
-    SlotResult,
-    load_mesh_data,
-    make_case,
-    measure,
-    preview,
-)
+from .jobs import load_job, noise_job, report_job, slot_args, slot_job, tune_job
 
-__all__ = ["JobRunner", "load_job", "noise_job", "report_job", "slot_job", "tune_job"]
-
-
-def load_job(path) -> MeshData:
-    """Read and prepare a mesh (see :func:`app.state.load_mesh_data`)."""
-    return load_mesh_data(path)
-
-
-def report_job(mesh: MeshData) -> tuple:
-    """``(mesh, report)``: the mesh report of a big mesh, computed after it is shown."""
-    from carpal_denoise.mesh.validate import mesh_report
-
-    return mesh, mesh_report(mesh.V, mesh.F)
-
-
-def noise_job(mesh: MeshData, noise: NoiseSettings) -> Case:
-    """The noisy case of a mesh."""
-    return make_case(mesh, noise)
-
-
-def slot_job(
-    key: str, method: str, preset: str, overrides: dict, case: Case, draws: NoiseDraws | None = None
-) -> Generator[Progress | SlotResult | DrawRow, None, SlotResult]:
-    """Run one method on a case and its further noise draws; return the measured result.
-
-    Yields the method's progress (its fraction spread over the draws).  After the first
-    draw's last step, a :class:`SlotResult` without CSV row is yielded (the view, which
-    shows the first draw, can be drawn while the metrics are computed); with several
-    draws, a :class:`DrawRow` follows each measured draw.  The result is the first
-    draw's, with every draw's row in ``draws``.  Closing this generator closes the
-    method's generator at its current ``yield``.
-    """
-    from dataclasses import replace
-
-    from carpal_denoise.evaluation.pipeline import row_for
-
-    draws = draws if draws is not None else NoiseDraws(case, 1)
-    n = len(draws)
-    first, rows = None, []
-    for i in range(n):
-        c = case if i == 0 else draws.case(i)
-        gen = get_method(method).steps(c.noisy, c.F, preset=preset, topology=c.topology,
-                                       **overrides)
-        try:
-            while True:
-                try:
-                    p = next(gen)
-                except StopIteration as stop:
-                    result = stop.value
-                    break
-                if n > 1:
-                    p = Progress((i + p.fraction) / n, f"seed {c.seed}: {p.message}", p.iteration)
-                yield p
-        finally:
-            gen.close()
-        if i == 0:
-            draft = preview(key, c, result)
-            yield draft
-            first = measure(key, c, result, draft)
-            row = first.row
-        else:
-            row = row_for(c, result)
-        rows.append(row)
-        if n > 1:
-            yield DrawRow(key, i, row)
-    return replace(first, draws=tuple(rows))
-
-
-def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
-    """Search a method's parameters on a tuning case (:func:`carpal_denoise.experiments.tune.tune_steps`).
-
-    Yields the search's :class:`Progress` between evaluations and returns its
-    :class:`~carpal_denoise.experiments.tune.TuneResult`.  Closing this generator closes the search,
-    which closes the running method at its next step.
-    """
-    from carpal_denoise.experiments.tune import tune_steps
-
-    gen = tune_steps(method, case, preset=preset, budget=budget)
-    try:
-        return (yield from gen)
-    finally:
-        gen.close()
+__all__ = ["JobRunner", "load_job", "noise_job", "report_job", "slot_args", "slot_job", "tune_job"]
 
 
 def _message(exc: BaseException) -> str:
@@ -132,16 +38,31 @@ class _ClosingGeneratorWorker(GeneratorWorker):
 
     superqt's worker only stops iterating on ``quit()``; closing here runs the method's
     ``finally`` blocks at once, off the GUI thread, instead of whenever the
-    generator is garbage-collected.
+    generator is garbage-collected.  The generator is the one :func:`_owning` made
+    and kept (superqt's own attributes are not read).
     """
+
+    def __init__(self, func, *args, **kwargs):
+        self.owned: list = []
+        super().__init__(_owning(func, self.owned), *args, **kwargs)
 
     def work(self):
         try:
             return super().work()
         finally:
-            gen = getattr(self, "_gen", None)  # superqt keeps the generator here
-            if gen is not None:
+            for gen in self.owned:
                 gen.close()
+
+
+def _owning(func: Callable, owned: list) -> Callable:
+    """A generator function delegating to ``func``'s generator, which it appends to ``owned``."""
+
+    def make(*args, **kwargs):
+        gen = func(*args, **kwargs)
+        owned.append(gen)
+        return (yield from gen)
+
+    return make
 
 
 class JobRunner(QObject):
@@ -272,8 +193,3 @@ class _Relay(QObject):
         self.runner._workers.discard(self.worker)
         self.worker = None
         self.deleteLater()
-
-
-def slot_args(slot: Slot, case: Case, draws: NoiseDraws | None = None) -> tuple:
-    """Arguments of :func:`slot_job` for a slot (copied, so later edits do not leak in)."""
-    return (slot.key, slot.method, slot.preset, dict(slot.overrides), case, draws)

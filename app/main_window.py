@@ -29,6 +29,8 @@ from PySide6.QtWidgets import (
     QProgressBar,
     QPushButton,
     QScrollArea,
+    QTableWidget,
+    QTableWidgetItem,
     QVBoxLayout,
     QWidget,
 )
@@ -137,6 +139,7 @@ class MainWindow(QMainWindow):
     slot_finished = Signal(str)
     all_finished = Signal()
     error_shown = Signal(str)
+    probe_changed = Signal(object)  # face id of the point probe, or None (cleared)
 
     def __init__(self, options: ViewerOptions | None = None, *, settings: QSettings | None = None,
                  start: bool = True):
@@ -189,7 +192,7 @@ class MainWindow(QMainWindow):
         self._build_status()
         self.color_panel.set_mode(self.options.color)
         if self.options.exit_after_export:  # figure making: the grid takes the window
-            for dock in (self.controls_dock, self.table_dock, self.report_dock):
+            for dock in (self.controls_dock, self.table_dock, self.report_dock, self.probe_dock):
                 dock.hide()
             self.view_toolbar.hide()
         self._connect_controller()
@@ -237,6 +240,23 @@ class MainWindow(QMainWindow):
         self.addDockWidget(Qt.DockWidgetArea.BottomDockWidgetArea, dock)
         self.table_dock = dock
 
+        self.probe_table = QTableWidget(0, 3)
+        self.probe_table.setEditTriggers(QTableWidget.EditTrigger.NoEditTriggers)
+        self.probe_table.verticalHeader().hide()
+        self.probe_table.horizontalHeader().setStretchLastSection(True)
+        self.probe_label = QLabel("click a point on any view; Esc clears it")
+        self.probe_label.setWordWrap(True)
+        box = QWidget()
+        blay = QVBoxLayout(box)
+        blay.setContentsMargins(4, 4, 4, 4)
+        blay.addWidget(self.probe_label)
+        blay.addWidget(self.probe_table)
+        dock = QDockWidget("Probe", self)
+        dock.setObjectName("probe")
+        dock.setWidget(box)
+        self.probe_dock = dock
+        self.grid.probed.connect(lambda _key, face: self.set_probe(face))
+
         self.report_panel = ReportPanel()
         dock = QDockWidget("Mesh report", self)
         dock.setObjectName("report")
@@ -244,6 +264,9 @@ class MainWindow(QMainWindow):
         self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, dock)
         self.report_dock = dock
         self.tabifyDockWidget(self.controls_dock, self.report_dock)
+        # a tab beside the controls: the grid keeps its room
+        self.addDockWidget(Qt.DockWidgetArea.LeftDockWidgetArea, self.probe_dock)
+        self.tabifyDockWidget(self.report_dock, self.probe_dock)
         self.controls_dock.raise_()
         self.resizeDocks([self.table_dock], [230], Qt.Orientation.Vertical)
 
@@ -342,7 +365,7 @@ class MainWindow(QMainWindow):
         tb.addAction(self.parallel_action)
         self._action(v, "Next &colouring", self._cycle_color, "C")
         v.addSeparator()
-        for dock in (self.controls_dock, self.table_dock, self.report_dock):
+        for dock in (self.controls_dock, self.table_dock, self.report_dock, self.probe_dock):
             v.addAction(dock.toggleViewAction())
 
         fm = bar.addMenu("F&igures")
@@ -353,7 +376,8 @@ class MainWindow(QMainWindow):
 
         r = bar.addMenu("&Run")
         self._action(r, "&Run all again", self.run_all, "F5")
-        self.cancel_action = self._action(r, "&Cancel", self.cancel, "Esc")
+        self.cancel_action = self._action(r, "&Cancel (Esc clears the probe first)", self._escape,
+                                          "Esc")
 
     def _build_status(self) -> None:
         sb = self.statusBar()
@@ -510,6 +534,7 @@ class MainWindow(QMainWindow):
             self.report_panel.show_report(mesh.model, ["computing the report…"])
         self.status_label.setText(f"{mesh.model}: {len(mesh.V)} vertices, {len(mesh.F)} faces")
         self._rebuild_views()
+        self._fill_probe()
         self.grid.render()
         if not self._first_frame_done:
             self._first_frame_done = True
@@ -540,6 +565,7 @@ class MainWindow(QMainWindow):
         self.color_panel.set_methods([(s.key, s.title()) for s in shown if s.key != "noisy"]
                                      + [(s.key, s.title()) for s in shown if s.key == "noisy"])
         self._recolor(render=False, record=False)
+        self._refresh_probe()
 
     def _noise_edited(self, noise: NoiseSettings) -> None:
         self.controller.edit_noise(noise)
@@ -571,6 +597,7 @@ class MainWindow(QMainWindow):
         self.table_model.set_expected(len(self.state.draws))
         for s in self.state.enabled_slots():
             self.grid.update_view(s.key, U=case.noisy)
+        self._refresh_probe()
         self._schedule_render()
 
     def run_all(self) -> None:
@@ -590,6 +617,7 @@ class MainWindow(QMainWindow):
         self.grid.update_view(key, U=res.result.U, angle=res.angle, distance=res.distance,
                               title=st.view_title(key))
         tuning = self.controller.is_tuning(key)
+        self._refresh_probe()
         changed = self._recolor(render=False, rescale=not tuning, record=False)
         self.grid.render([key] if tuning and not changed else None)
         self.slot_drawn.emit(key)
@@ -651,6 +679,54 @@ class MainWindow(QMainWindow):
         self.undo_action.setEnabled(u is not None)
         self.redo_action.setText(f"&Redo {r}" if r else "&Redo")
         self.redo_action.setEnabled(r is not None)
+
+    # ================================================================== point probe
+    def set_probe(self, face: int | None) -> None:
+        """Probe face ``face``: a marker on it in every view and each method's values there."""
+        st = self.state
+        if face is not None and (st.mesh is None or not 0 <= face < len(st.mesh.F)):
+            face = None
+        self.grid.show_probe(face)
+        self._fill_probe()
+        (self.probe_dock if face is not None else self.controls_dock).raise_()
+        self._schedule_render()
+        self.probe_changed.emit(face)
+
+    def clear_probe(self) -> None:
+        self.set_probe(None)
+
+    def _fill_probe(self) -> None:
+        face = self.grid.probe_face
+        t = self.probe_table
+        scan = self.state.scan
+        t.setHorizontalHeaderLabels(
+            ["view", "displacement" if scan else "angle error (°)",
+             "" if scan else "distance to clean"])
+        if face is None:
+            t.setRowCount(0)
+            self.probe_label.setText("click a point on any view; Esc clears it")
+            return
+        rows = self.state.probe(face)
+        self.probe_label.setText(f"face {face} (mean of its 3 vertices for distances)")
+        t.setRowCount(len(rows))
+        for i, r in enumerate(rows):
+            cells = ([r["title"], f"{r['distance']:.4g}", ""] if scan else
+                     [r["title"], f"{r['angle']:.2f}", f"{r['distance']:.4g}"])
+            for j, text in enumerate(cells):
+                t.setItem(i, j, QTableWidgetItem(text))
+        t.resizeColumnsToContents()
+
+    def _refresh_probe(self) -> None:
+        if self.grid.probe_face is not None:
+            self.grid.show_probe(self.grid.probe_face)  # the views' vertices moved
+            self._fill_probe()
+
+    def _escape(self) -> None:
+        """Esc: clear the probe when one is shown, else cancel the running jobs."""
+        if self.grid.probe_face is not None:
+            self.clear_probe()
+        else:
+            self.cancel()
 
     def cancel(self) -> None:
         """Stop every running job; unfinished views keep the noisy mesh."""

@@ -592,6 +592,25 @@ class ViewerState:
             return None
         return res.angle if self.color_mode == "angle" else res.distance
 
+    def probe(self, face: int) -> list[dict]:
+        """What each shown slot has at face ``face``: one dict per slot with a result.
+
+        Keys: ``key``, ``title``, ``angle`` (the face's normal angle error, degrees; NaN
+        for a real scan) and ``distance`` (mean over the face's three vertices of the
+        distance to the clean mesh, or for a real scan the displacement from the input).
+        """
+        out = []
+        if self.mesh is None or not (0 <= face < len(self.mesh.F)):
+            return out
+        tri = self.mesh.F[face]
+        for s in self.enabled_slots():
+            res = self.results.get(s.key)
+            if res is None:
+                continue
+            out.append({"key": s.key, "title": s.title(), "angle": float(res.angle[face]),
+                        "distance": float(np.mean(res.distance[tri]))})
+        return out
+
     def difference(self) -> np.ndarray | None:
         """Per-vertex distance between the outputs of the two slots of :attr:`diff_pair`.
 

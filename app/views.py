@@ -20,6 +20,8 @@ from .state import COLOR_MODES, grid_shape
 __all__ = ["ComparisonGrid", "STANDARD_VIEWS"]
 
 BONE = "#e8dfcc"
+#: Colour of the point probe's markers.
+PROBE_COLOR = "#ff2d55"
 BACKGROUND = "#2b2b2e"
 #: Standard views: direction from the focal point to the camera, and the view-up.
 STANDARD_VIEWS = {
@@ -140,6 +142,7 @@ class ComparisonGrid(QWidget):
     """
 
     rendered = Signal()
+    probed = Signal(str, int)  # a click (no drag) on a view's surface: view key, face id
 
     def __init__(self, parent: QWidget | None = None, *, multi_samples: int = 1):
         super().__init__(parent)
@@ -176,6 +179,9 @@ class ComparisonGrid(QWidget):
         self._settle.setInterval(SETTLE_MS)
         self._settle.timeout.connect(self.end_interaction)
         self.last_drawn: list[str] = []  # views drawn by the last render()
+        self._down_at: tuple[int, int] | None = None
+        self._probe_actors: dict[str, object] = {}  # view key -> marker actor
+        self.probe_face: int | None = None
         # The interactor (and its GL context) is made by the first set_views.
         self._placeholder = QLabel("loading…", self)
         self._placeholder.setAlignment(Qt.AlignmentFlag.AlignCenter)
@@ -213,8 +219,14 @@ class ComparisonGrid(QWidget):
         if style is not None:  # camera drags and wheel steps draw the proxies
             style.AddObserver("StartInteractionEvent", lambda *_: self.begin_interaction())
             style.AddObserver("EndInteractionEvent", lambda *_: self._settle.start())
+            # the style consumes the button release: a click ends as an interaction
+            style.AddObserver("EndInteractionEvent", lambda *_: self._button_up(p.iren.interactor, ""))
+        iren = p.iren.interactor
+        iren.AddObserver("LeftButtonPressEvent", self._button_down, 100.0)
+        iren.AddObserver("LeftButtonReleaseEvent", self._button_up, 100.0)  # when not consumed
         self._layout.addWidget(p)
         self.plotter = p
+        self._probe_actors = {}
         self._saved_camera = camera
 
     def set_views(self, keys: list[str], V: np.ndarray, F: np.ndarray,
@@ -231,6 +243,8 @@ class ComparisonGrid(QWidget):
             Title text per key.
         """
         same_mesh = self._faces is not None and self._faces is F
+        if not same_mesh:
+            self.probe_face = None  # face ids of another mesh
         self._settle.stop()
         self.lod_active = False
         self.proxies.clear()
@@ -375,6 +389,68 @@ class ComparisonGrid(QWidget):
                 proxy.point_data[DISTANCE] = proxy_points(distance, cluster, counts)
             if difference is not None:
                 proxy.point_data[DIFFERENCE] = proxy_points(difference, cluster, counts)
+
+    # ---------------------------------------------------------------- point probe
+    def _button_down(self, iren, _event) -> None:
+        self._down_at = iren.GetEventPosition()
+
+    def _button_up(self, iren, _event) -> None:
+        down, self._down_at = self._down_at, None
+        x, y = iren.GetEventPosition()
+        if down is None or abs(x - down[0]) + abs(y - down[1]) > 3:
+            return  # a camera drag, not a click
+        key, face = self.pick(x, y)
+        if face >= 0:
+            self.probed.emit(key, face)
+
+    def pick(self, x: int, y: int) -> tuple[str | None, int]:
+        """The view and face under display point ``(x, y)`` (VTK pixels, origin bottom left).
+
+        ``(None, -1)`` when no surface is there.
+        """
+        from vtkmodules.vtkRenderingCore import vtkCellPicker
+
+        p = self.plotter
+        if p is None or not self.keys:
+            return None, -1
+        ren = p.iren.interactor.FindPokedRenderer(x, y)
+        index = next((i for i, r in enumerate(p.renderers) if r is ren), None)
+        if index is None or index >= len(self.keys):
+            return None, -1
+        key = self.keys[index]
+        picker = vtkCellPicker()
+        picker.SetTolerance(0.0005)
+        if not picker.Pick(x, y, 0, ren):
+            return key, -1
+        actor, cell = picker.GetActor(), picker.GetCellId()
+        if actor is self.actors.get(key):
+            return key, int(cell)
+        if actor is self.proxy_actors.get(key) and self._lod is not None:
+            return key, int(self._lod[2][cell])  # the proxy triangle's source face
+        return key, -1
+
+    def show_probe(self, face: int | None) -> None:
+        """Mark face ``face`` (the same face of every view) with a small sphere; ``None`` clears."""
+        p = self.plotter
+        for key, actor in self._probe_actors.items():
+            if p is not None and key in self.keys:
+                p.renderers[self.keys.index(key)].RemoveActor(actor)
+        self._probe_actors = {}
+        self.probe_face = face
+        if face is None or p is None or self._faces is None or not (0 <= face < len(self._faces)):
+            return
+        tri = self._faces[face]
+        size = np.ptp(self._fit_points, axis=0).max() if len(self._fit_points) > 1 else 1.0
+        for i, key in enumerate(self.keys):
+            center = np.asarray(self.meshes[key].points)[tri].mean(axis=0)
+            marker = pv.Sphere(radius=0.02 * float(size), center=center, theta_resolution=16,
+                               phi_resolution=16)
+            actor = pv.Actor(mapper=pv.DataSetMapper(marker))
+            actor.prop.color = PROBE_COLOR
+            actor.prop.lighting = False
+            actor.SetPickable(False)
+            p.renderers[i].AddActor(actor)
+            self._probe_actors[key] = actor
 
     # ---------------------------------------------------------------- level of detail
     def begin_interaction(self) -> None:

@@ -29,8 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
         prog="carpal-denoise view",
         description="Compare denoisers side by side in linked 3D views with a live metric table.",
     )
-    p.add_argument("mesh", nargs="?", metavar="MESH",
-                   help="clean mesh (ply, stl, obj, off, vtk, vtp); default: the embedded bone")
+    p.add_argument("mesh", nargs="*", metavar="MESH",
+                   help="clean mesh (ply, stl, obj, off, vtk, vtp), several meshes or a folder of "
+                        "them (a set of bones, one list); default: the embedded bone")
     p.add_argument("--scan", action="store_true",
                    help="MESH is a real noisy scan: no noise is injected and there is no "
                         "ground truth (displacement from the input and Q only)")
@@ -47,7 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="methods to show: NAME (all its views) or NAME:PRESET; default: all")
     p.add_argument("--color", default="angle", choices=list(COLOR_MODES),
                    help="surface colouring (default: angle)")
-    p.add_argument("--screenshot", metavar="PATH", help="write the grid as PNG when all finished")
+    p.add_argument("--screenshot", metavar="PATH",
+                   help="write the grid as PNG when all finished; '{model}' in PATH is the mesh's "
+                        "name (needed with several meshes: one file per bone)")
     p.add_argument("--metrics-csv", metavar="PATH",
                    help="write the metric table as CSV (the CLI's columns) when all finished")
     p.add_argument("--scale", type=int, default=1, help="screenshot resolution factor (default: 1)")
@@ -58,6 +61,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar in script mode")
     p.add_argument("--quit-after-first-frame", action="store_true", help=argparse.SUPPRESS)
     return p
+
+
+def _mesh_paths(items) -> list:
+    """The meshes named on the command line; a folder gives its mesh files, sorted."""
+    from carpal_denoise.mesh.io import READ_FORMATS
+    from carpal_denoise.mesh.validate import MeshError
+
+    out = []
+    for item in items or []:
+        p = Path(item)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.is_file() and q.suffix.lower() in READ_FORMATS)
+            if not found:
+                raise MeshError(f"{p}: no mesh file ({', '.join(READ_FORMATS)}) in this folder")
+            out.extend(found)
+        else:
+            out.append(p)
+    return out
 
 
 def _options(args, parser):
@@ -79,8 +100,12 @@ def _options(args, parser):
     for path in (args.screenshot, args.metrics_csv):
         if path is not None and not Path(path).parent.is_dir():
             parser.error(f"{path}: folder {Path(path).parent} does not exist")
+    meshes = _mesh_paths(args.mesh)
+    if len(meshes) > 1 and args.screenshot and "{model}" not in args.screenshot:
+        raise MeshError("with several meshes --screenshot needs '{model}' in its path "
+                        "(one file per bone)")
     return ViewerOptions(
-        mesh=Path(args.mesh) if args.mesh else None, noise=noise, methods=args.methods,
+        mesh=meshes[0] if meshes else None, meshes=meshes, noise=noise, methods=args.methods,
         color=args.color, screenshot=Path(args.screenshot) if args.screenshot else None,
         metrics_csv=Path(args.metrics_csv) if args.metrics_csv else None,
         exit_after_export=args.exit_after_export, scale=args.scale, transparent=args.transparent,

@@ -21,7 +21,8 @@ import time
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 from psygnal import Signal
@@ -213,6 +214,21 @@ def _short(v) -> str:
     return f"{v:.4g}" if isinstance(v, float) else str(v)
 
 
+@dataclass
+class _Bone:
+    """What one bone of a set keeps while another is shown."""
+
+    mesh: object
+    scan: bool
+    noise: NoiseSettings
+    slots: tuple
+    results: OrderedDict
+    cases: OrderedDict
+    undo: list
+    redo: list
+    rows: list = field(default_factory=list)
+
+
 class Controller:
     """The viewer's run flow over a :class:`ViewerState`; reports through its signals.
 
@@ -263,6 +279,10 @@ class Controller:
     session_checked(matched, differences)
     history_changed
         The undo or redo stack changed (:meth:`undo_text`, :meth:`redo_text`).
+    bones_changed(paths)
+        A set of bones was opened (:meth:`open_bones`; empty: a single mesh).
+    bone_switched(index)
+        Bone ``index`` of the set is shown now.
     """
 
     loading = Signal(object)
@@ -286,6 +306,8 @@ class Controller:
     settings_restored = Signal()
     session_checked = Signal(int, list)
     history_changed = Signal()
+    bones_changed = Signal(list)
+    bone_switched = Signal(int)
 
     def __init__(self, state: ViewerState, executor: Executor, *,
                  make_timer: Callable[[int, Callable], Timer] = ManualTimer,
@@ -312,6 +334,9 @@ class Controller:
         self._last_edit = (None, -1e9)  # (target, clock) of the last recorded step
         self._results_cache: OrderedDict = OrderedDict()
         self._cases: OrderedDict = OrderedDict()
+        self.bones: list[Path] = []  # a set of bones (one wrist), or empty
+        self.bone = -1  # the bone shown
+        self._bones: dict[int, _Bone] = {}
 
     # ================================================================ queries
     def is_tuning(self, key: str) -> bool:
@@ -329,10 +354,93 @@ class Controller:
         return Settings(self.noise, slots, (st.color_mode, st.cmap, st.clim, st.diff_pair))
 
     # ================================================================ files
+    def open_bones(self, paths, *, scan: bool = False) -> None:
+        """Open a set of bones (one wrist): each keeps its noise, parameters and results.
+
+        The first is loaded now, the others when :meth:`switch_bone` shows them.
+        """
+        self.bones = [Path(p) for p in paths]
+        self._bones = {}
+        self.bone = -1
+        self._load_as_scan = bool(scan)
+        self.bones_changed.emit(list(self.bones))
+        if self.bones:
+            self.switch_bone(0)
+
+    def switch_bone(self, index: int) -> None:
+        """Show bone ``index`` of the set; what it had (noise, parameters, results) comes back."""
+        if self.closed or not 0 <= index < len(self.bones) or index == self.bone:
+            return
+        self._save_bone()
+        self.bone = index
+        self.bone_switched.emit(index)
+        kept = self._bones.get(index)
+        if kept is None:
+            self._load(self.bones[index], self._load_as_scan)
+            return
+        st = self.state
+        self.executor.cancel_all()
+        self.debounce.stop()
+        self._pending.clear()
+        self._noise_pending = False
+        st.set_mesh(kept.mesh, scan=kept.scan)
+        self.noise = kept.noise
+        for key, on, preset, ov in kept.slots:
+            slot = st.ensure_slot(key)
+            slot.enabled, slot.preset, slot.overrides = on, preset, json.loads(ov)
+        self._results_cache, self._cases = kept.results, kept.cases
+        self._undo, self._redo = kept.undo, kept.redo
+        self._settings = self.settings()
+        self._last_edit = (None, -1e9)
+        self._drawn.clear()
+        self.settings_restored.emit()
+        self.history_changed.emit()
+        self.mesh_loaded.emit(kept.mesh)
+        self.start_noise(cached=True)
+
+    def _save_bone(self) -> None:
+        st = self.state
+        if self.bone < 0 or st.mesh is None or st.mesh.path is None:
+            return
+        if Path(st.mesh.path).resolve() != self.bones[self.bone].resolve():
+            return  # this bone failed to load: the mesh shown is another's
+        self._bones[self.bone] = _Bone(st.mesh, st.scan, self.noise, self.settings().slots,
+                                       self._results_cache, self._cases, self._undo, self._redo,
+                                       st.rows())
+        self._results_cache, self._cases = OrderedDict(), OrderedDict()
+        self._undo, self._redo = [], []
+
+    def all_rows(self) -> list[dict]:
+        """CSV rows of every bone of the set that has them (the shown one's finished rows);
+        of the mesh shown when no set is open."""
+        if not self.bones:
+            return self.state.rows()
+        out = []
+        for i in range(len(self.bones)):
+            if i == self.bone:
+                out.extend(self.state.rows())
+            elif i in self._bones:
+                out.extend(self._bones[i].rows)
+        return out
+
     def open_mesh(self, path=None, *, scan: bool = False) -> None:
-        """Load ``path`` (the default bone when ``None``) in the background."""
+        """Load ``path`` (the default bone when ``None``) in the background.
+
+        A path of the open set of bones switches to it; another path leaves the set.
+        """
         if self.closed:
             return
+        if path is not None and self.bones:
+            p = Path(path).resolve()
+            match = [i for i, b in enumerate(self.bones) if b.resolve() == p]
+            if match:
+                self.switch_bone(match[0])
+                return
+            self.bones, self._bones, self.bone = [], {}, -1
+            self.bones_changed.emit([])
+        self._load(path, scan)
+
+    def _load(self, path, scan: bool) -> None:
         self._load_as_scan = bool(scan)
         self.loading.emit(path)
         self.executor.cancel_all()

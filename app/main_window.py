@@ -24,6 +24,7 @@ from PySide6.QtWidgets import (
     QFileDialog,
     QInputDialog,
     QLabel,
+    QListWidget,
     QMainWindow,
     QMessageBox,
     QProgressBar,
@@ -68,6 +69,7 @@ class ViewerOptions:
     """What ``carpal-denoise view`` was asked to do (see :mod:`app.__main__`)."""
 
     mesh: Path | None = None
+    meshes: list = field(default_factory=list)  # a set of bones (two or more paths)
     noise: NoiseSettings = field(default_factory=NoiseSettings)
     methods: str | None = None
     color: str = "angle"
@@ -205,7 +207,35 @@ class MainWindow(QMainWindow):
         self._progress_timer.setInterval(PROGRESS_MS)
         self._progress_timer.timeout.connect(self._refresh_progress_bar)
         if start:
-            QTimer.singleShot(0, lambda: self.open_mesh(self.options.mesh, scan=self.options.scan))
+            QTimer.singleShot(0, self._open_start)
+
+    def _open_start(self) -> None:
+        o = self.options
+        if len(o.meshes) > 1:
+            self.open_bones(o.meshes, scan=o.scan)
+        else:
+            self.open_mesh(o.meshes[0] if o.meshes else o.mesh, scan=o.scan)
+
+    def open_bones(self, paths, *, scan: bool = False) -> None:
+        """Open a set of bones: a list dock switches between them; each keeps its settings."""
+        if not self._closing:
+            self.controller.open_bones(paths, scan=scan)
+            self._update_progress()
+
+    def _bones_changed(self, paths: list) -> None:
+        lst = self.bone_list
+        lst.blockSignals(True)
+        lst.clear()
+        for p in paths:
+            lst.addItem(Path(p).stem)
+        lst.blockSignals(False)
+        self.bones_dock.setVisible(len(paths) > 1 and not self.options.exit_after_export)
+
+    def _bone_switched(self, index: int) -> None:
+        lst = self.bone_list
+        lst.blockSignals(True)
+        lst.setCurrentRow(index)
+        lst.blockSignals(False)
 
     # ================================================================== building
     def _build_docks(self) -> None:
@@ -256,6 +286,16 @@ class MainWindow(QMainWindow):
         dock.setWidget(box)
         self.probe_dock = dock
         self.grid.probed.connect(lambda _key, face: self.set_probe(face))
+
+        self.bone_list = QListWidget()
+        self.bone_list.setMaximumWidth(180)  # names only: the grid keeps its room
+        self.bone_list.currentRowChanged.connect(lambda i: self.controller.switch_bone(i))
+        dock = QDockWidget("Bones", self)
+        dock.setObjectName("bones")
+        dock.setWidget(self.bone_list)
+        self.addDockWidget(Qt.DockWidgetArea.RightDockWidgetArea, dock)
+        dock.hide()
+        self.bones_dock = dock
 
         self.report_panel = ReportPanel()
         dock = QDockWidget("Mesh report", self)
@@ -398,10 +438,12 @@ class MainWindow(QMainWindow):
     def open_dialog(self) -> None:
         pattern = " ".join(f"*{e}" for e in READ_FORMATS)
         start = str(self.state.mesh.path.parent) if self.state.mesh and self.state.mesh.path else ""
-        path, _ = QFileDialog.getOpenFileName(self, "Open mesh", start,
-                                              f"Meshes ({pattern});;All files (*)")
-        if path:
-            self.open_mesh(path)
+        paths, _ = QFileDialog.getOpenFileNames(self, "Open mesh (several: a set of bones)", start,
+                                                f"Meshes ({pattern});;All files (*)")
+        if len(paths) > 1:
+            self.open_bones(paths)
+        elif paths:
+            self.open_mesh(paths[0])
 
     def open_scan_dialog(self) -> None:
         pattern = " ".join(f"*{e}" for e in READ_FORMATS)
@@ -487,6 +529,8 @@ class MainWindow(QMainWindow):
         c.settings_restored.connect(self._settings_restored)
         c.session_checked.connect(self._session_checked)
         c.history_changed.connect(self._update_edit_menu)
+        c.bones_changed.connect(self._bones_changed)
+        c.bone_switched.connect(self._bone_switched)
 
     def _on_loading(self, path) -> None:
         self.status_label.setText(f"reading {path or default_mesh_path().name}…")
@@ -1001,7 +1045,8 @@ class MainWindow(QMainWindow):
     # ================================================================== exports
     def _protect(self) -> list:
         m = self.state.mesh
-        return [m.path] if m is not None and m.path is not None else []
+        paths = [m.path] if m is not None and m.path is not None else []
+        return paths + list(self.controller.bones)
 
     def export_screenshot(self, path, key: str | None = None, *, scale: int | None = None,
                           transparent: bool | None = None) -> Path:
@@ -1020,7 +1065,7 @@ class MainWindow(QMainWindow):
         With several draws the statistics go beside it, in ``<stem>.summary.csv``
         (:func:`app.export.write_summary_csv`).
         """
-        out = export.write_metrics_csv(path, self.state.rows(), protect=self._protect())
+        out = export.write_metrics_csv(path, self.controller.all_rows(), protect=self._protect())
         if self.state.draws is not None and len(self.state.draws) > 1:
             export.write_summary_csv(
                 export.summary_path(path), self.state.draw_rows(), protect=self._protect())
@@ -1092,10 +1137,16 @@ class MainWindow(QMainWindow):
         if self._exported or not (o.screenshot or o.metrics_csv or o.exit_after_export):
             return
         self._exported = True
+        c = self.controller
+        more = bool(c.bones) and c.bone < len(c.bones) - 1
         try:
             if o.screenshot:
-                p = self.export_screenshot(o.screenshot, scale=o.scale, transparent=o.transparent)
+                shot = str(o.screenshot).replace("{model}", self.state.mesh.model)
+                p = self.export_screenshot(shot, scale=o.scale, transparent=o.transparent)
                 print(f"wrote {p}", flush=True)
+            if more:  # the next bone; the CSV follows the last one
+                QTimer.singleShot(0, lambda: c.switch_bone(c.bone + 1))
+                return
             if o.metrics_csv:
                 p = self.export_csv(o.metrics_csv)
                 print(f"wrote {p}", flush=True)

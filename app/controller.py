@@ -471,6 +471,21 @@ class Controller:
             self._tuning.discard(key[5:])
             self.tune_stopped.emit(key[5:], "tuning failed")
         self.failed.emit(key, message)
+        if key == "load":
+            self._resume()
+
+    def _resume(self) -> None:
+        """A load failed: the mesh shown finishes what the load's start had cancelled."""
+        st = self.state
+        if st.mesh is None or self.closed:
+            return
+        if st.case is None:
+            self.start_noise()
+            return
+        for s in st.enabled_slots():
+            res = st.results.get(s.key)
+            if (res is None or not res.measured) and not self.executor.is_live(f"slot:{s.key}"):
+                self.start_slot(s.key, priority=50)
 
     def job_progressed(self, key: str, progress) -> None:
         if self.closed:

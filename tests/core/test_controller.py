@@ -155,10 +155,16 @@ def test_bad_file_reports_and_keeps_the_mesh(ctl, tmp_path):
     bad = tmp_path / "broken.ply"
     bad.write_text("ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
     mesh = ctl.state.mesh
+    slot = ctl.state.slot("taubin:default")
+    slot.set_value("number_of_iterations", 4)
+    ctl.edit_slot(slot.key)  # a run in progress when the bad file is opened
     ctl.open_mesh(bad)
+    assert not ctl.executor.is_live("slot:taubin:default")  # the load cancelled it
     ctl.executor.run()
-    assert ctl.events[-1][0] == "failed"
+    assert ("failed", ("load",)) in ctl.events
     assert ctl.state.mesh is mesh
+    # the mesh shown finished what the load had cancelled
+    assert ctl.state.finished() and '"number_of_iterations": 4' in ctl.state.results[slot.key].row["params"]
 
 
 def test_difference_is_zero_for_one_method_twice(ctl):

@@ -20,6 +20,8 @@ from .state import COLOR_MODES, grid_shape
 __all__ = ["ComparisonGrid", "STANDARD_VIEWS"]
 
 BONE = "#e8dfcc"
+#: Colour of the point probe's markers.
+PROBE_COLOR = "#ff2d55"
 BACKGROUND = "#2b2b2e"
 #: Standard views: direction from the focal point to the camera, and the view-up.
 STANDARD_VIEWS = {
@@ -44,7 +46,7 @@ FIT_MARGIN = 0.10
 #: Points used to measure the mesh's extent on screen when fitting the camera.
 FIT_POINTS = 20_000
 # Array names on every view's PolyData.
-ANGLE, DISTANCE = "angle_deg", "distance"
+ANGLE, DISTANCE, DIFFERENCE = "angle_deg", "distance", "difference"
 #: Views of a mesh with more faces are drawn from a coarse proxy while the camera moves
 #: (software rendering draws about 3M triangles a second); the full mesh is drawn again
 #: SETTLE_MS after the last movement.
@@ -140,6 +142,7 @@ class ComparisonGrid(QWidget):
     """
 
     rendered = Signal()
+    probed = Signal(str, int)  # a click (no drag) on a view's surface: view key, face id
 
     def __init__(self, parent: QWidget | None = None, *, multi_samples: int = 1):
         super().__init__(parent)
@@ -159,6 +162,7 @@ class ComparisonGrid(QWidget):
         self.bar_title: vtkTextActor | None = None
         self._bar_fonts: list = []
         self.mode = "shaded"
+        self._plain: tuple = ("clean",)  # views drawn shaded in every colouring
         self.wireframe = False
         self.parallel = False
         self._faces: np.ndarray | None = None
@@ -175,6 +179,9 @@ class ComparisonGrid(QWidget):
         self._settle.setInterval(SETTLE_MS)
         self._settle.timeout.connect(self.end_interaction)
         self.last_drawn: list[str] = []  # views drawn by the last render()
+        self._down_at: tuple[int, int] | None = None
+        self._probe_actors: dict[str, object] = {}  # view key -> marker actor
+        self.probe_face: int | None = None
         # The interactor (and its GL context) is made by the first set_views.
         self._placeholder = QLabel("loading…", self)
         self._placeholder.setAlignment(Qt.AlignmentFlag.AlignCenter)
@@ -212,8 +219,14 @@ class ComparisonGrid(QWidget):
         if style is not None:  # camera drags and wheel steps draw the proxies
             style.AddObserver("StartInteractionEvent", lambda *_: self.begin_interaction())
             style.AddObserver("EndInteractionEvent", lambda *_: self._settle.start())
+            # the style consumes the button release: a click ends as an interaction
+            style.AddObserver("EndInteractionEvent", lambda *_: self._button_up(p.iren.interactor, ""))
+        iren = p.iren.interactor
+        iren.AddObserver("LeftButtonPressEvent", self._button_down, 100.0)
+        iren.AddObserver("LeftButtonReleaseEvent", self._button_up, 100.0)  # when not consumed
         self._layout.addWidget(p)
         self.plotter = p
+        self._probe_actors = {}
         self._saved_camera = camera
 
     def set_views(self, keys: list[str], V: np.ndarray, F: np.ndarray,
@@ -230,6 +243,8 @@ class ComparisonGrid(QWidget):
             Title text per key.
         """
         same_mesh = self._faces is not None and self._faces is F
+        if not same_mesh:
+            self.probe_face = None  # face ids of another mesh
         self._settle.stop()
         self.lod_active = False
         self.proxies.clear()
@@ -281,7 +296,7 @@ class ComparisonGrid(QWidget):
             self._principal_view()
         self._saved_camera = None
         self._apply_style()
-        self.apply_coloring(self.mode, self.lut.scalar_range, None, "")
+        self.apply_coloring(self.mode, self.lut.scalar_range, None, "", plain=self._plain)
 
     def _add_bar_strip(self, mapper) -> None:
         """Shrink the views to make room for a strip along the bottom with the scalar bar.
@@ -347,8 +362,9 @@ class ComparisonGrid(QWidget):
         return w / h if w > 10 and h > 10 else 16 / 9
 
     # ---------------------------------------------------------------- content
-    def update_view(self, key: str, *, U=None, angle=None, distance=None, title=None) -> None:
-        """Replace a view's vertices, error arrays or title (no render)."""
+    def update_view(self, key: str, *, U=None, angle=None, distance=None, title=None,
+                    difference=None) -> None:
+        """Replace a view's vertices, error arrays, difference array or title (no render)."""
         if key not in self.meshes:
             return
         mesh = self.meshes[key]
@@ -358,6 +374,8 @@ class ComparisonGrid(QWidget):
             mesh.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)
         if distance is not None:
             mesh.point_data[DISTANCE] = np.asarray(distance, dtype=np.float64)
+        if difference is not None:
+            mesh.point_data[DIFFERENCE] = np.asarray(difference, dtype=np.float64)
         if title is not None:
             self.titles[key].SetInput(title)
         proxy = self.proxies.get(key)
@@ -369,6 +387,70 @@ class ComparisonGrid(QWidget):
                 proxy.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)[source]
             if distance is not None:
                 proxy.point_data[DISTANCE] = proxy_points(distance, cluster, counts)
+            if difference is not None:
+                proxy.point_data[DIFFERENCE] = proxy_points(difference, cluster, counts)
+
+    # ---------------------------------------------------------------- point probe
+    def _button_down(self, iren, _event) -> None:
+        self._down_at = iren.GetEventPosition()
+
+    def _button_up(self, iren, _event) -> None:
+        down, self._down_at = self._down_at, None
+        x, y = iren.GetEventPosition()
+        if down is None or abs(x - down[0]) + abs(y - down[1]) > 3:
+            return  # a camera drag, not a click
+        key, face = self.pick(x, y)
+        if face >= 0:
+            self.probed.emit(key, face)
+
+    def pick(self, x: int, y: int) -> tuple[str | None, int]:
+        """The view and face under display point ``(x, y)`` (VTK pixels, origin bottom left).
+
+        ``(None, -1)`` when no surface is there.
+        """
+        from vtkmodules.vtkRenderingCore import vtkCellPicker
+
+        p = self.plotter
+        if p is None or not self.keys:
+            return None, -1
+        ren = p.iren.interactor.FindPokedRenderer(x, y)
+        index = next((i for i, r in enumerate(p.renderers) if r is ren), None)
+        if index is None or index >= len(self.keys):
+            return None, -1
+        key = self.keys[index]
+        picker = vtkCellPicker()
+        picker.SetTolerance(0.0005)
+        if not picker.Pick(x, y, 0, ren):
+            return key, -1
+        actor, cell = picker.GetActor(), picker.GetCellId()
+        if actor is self.actors.get(key):
+            return key, int(cell)
+        if actor is self.proxy_actors.get(key) and self._lod is not None:
+            return key, int(self._lod[2][cell])  # the proxy triangle's source face
+        return key, -1
+
+    def show_probe(self, face: int | None) -> None:
+        """Mark face ``face`` (the same face of every view) with a small sphere; ``None`` clears."""
+        p = self.plotter
+        for key, actor in self._probe_actors.items():
+            if p is not None and key in self.keys:
+                p.renderers[self.keys.index(key)].RemoveActor(actor)
+        self._probe_actors = {}
+        self.probe_face = face
+        if face is None or p is None or self._faces is None or not (0 <= face < len(self._faces)):
+            return
+        tri = self._faces[face]
+        size = np.ptp(self._fit_points, axis=0).max() if len(self._fit_points) > 1 else 1.0
+        for i, key in enumerate(self.keys):
+            center = np.asarray(self.meshes[key].points)[tri].mean(axis=0)
+            marker = pv.Sphere(radius=0.02 * float(size), center=center, theta_resolution=16,
+                               phi_resolution=16)
+            actor = pv.Actor(mapper=pv.DataSetMapper(marker))
+            actor.prop.color = PROBE_COLOR
+            actor.prop.lighting = False
+            actor.SetPickable(False)
+            p.renderers[i].AddActor(actor)
+            self._probe_actors[key] = actor
 
     # ---------------------------------------------------------------- level of detail
     def begin_interaction(self) -> None:
@@ -393,8 +475,15 @@ class ComparisonGrid(QWidget):
             self.proxy_actors[key].SetVisibility(False)
         self.render()
 
-    def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str) -> None:
-        """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``."""
+    def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str, *,
+                       plain=("clean",)) -> None:
+        """Colour every view by ``mode`` with one range ``clim`` and colormap ``cmap``.
+
+        The views in ``plain`` are drawn shaded whatever the mode: the clean reference
+        (its error is 0 everywhere, a flat silhouette in one colour) and, in the
+        *difference* colouring, every view but the two compared.
+        """
+        self._plain = tuple(plain)
         self.mode = mode
         if cmap is not None and cmap != self._cmap:
             self.lut.apply_cmap(cmap, n_values=256)
@@ -402,15 +491,19 @@ class ComparisonGrid(QWidget):
         lo, hi = float(clim[0]), float(clim[1])
         self.lut.scalar_range = (lo, hi if hi > lo else lo + 1e-12)
         colored = COLOR_MODES.get(mode) is not None
-        for actor in list(self.actors.values()) + list(self.proxy_actors.values()):
+        pairs = list(self.actors.items()) + list(self.proxy_actors.items())
+        for key, actor in pairs:
             m = actor.mapper
-            m.SetScalarVisibility(colored)
+            m.SetScalarVisibility(colored and key not in self._plain)
             if mode == "angle":
                 m.SetScalarModeToUseCellFieldData()
                 m.SelectColorArray(ANGLE)
             elif mode in ("distance", "displacement"):
                 m.SetScalarModeToUsePointFieldData()
                 m.SelectColorArray(DISTANCE)
+            elif mode == "difference":
+                m.SetScalarModeToUsePointFieldData()
+                m.SelectColorArray(DIFFERENCE)
         if self.scalar_bar is not None:
             self.scalar_bar.SetVisibility(colored)
             self.bar_title.SetVisibility(colored)

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
+import struct
+import subprocess
+import sys
+import termios
 from pathlib import Path
 
 import numpy as np
@@ -99,3 +105,26 @@ def box():
 @pytest.fixture
 def plane():
     return grid_plane(12)
+
+
+def run_cli_on_pty(*args, cols: int = 120, timeout: float = 60):
+    """Run ``carpal-denoise ARGS`` with stderr on a pseudo-terminal of ``cols`` columns and
+    stdout on a pipe; return ``(returncode, stdout, terminal text)``."""
+    master, slave = os.openpty()
+    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, cols, 0, 0))
+    proc = subprocess.Popen([sys.executable, "-m", "carpal_denoise", *map(str, args)],
+                            stdout=subprocess.PIPE, stderr=slave, stdin=subprocess.DEVNULL)
+    os.close(slave)
+    chunks = []
+    while True:
+        try:
+            data = os.read(master, 65536)
+        except OSError:  # EIO: the child closed its end
+            break
+        if not data:
+            break
+        chunks.append(data)
+    os.close(master)
+    out = proc.stdout.read().decode()
+    proc.wait(timeout)
+    return proc.returncode, out, b"".join(chunks).decode(errors="replace")

@@ -1,15 +1,11 @@
 """The terminal progress bar: seen through a real pseudo-terminal, absent from pipes."""
 
-import fcntl
-import os
 import re
-import struct
 import subprocess
 import sys
-import termios
 
 import pytest
-from conftest import icosphere
+from conftest import icosphere, run_cli_on_pty
 
 from carpal_denoise.mesh.io import write_mesh
 
@@ -19,35 +15,13 @@ def ball(tmp_path_factory):
     return write_mesh(tmp_path_factory.mktemp("progress") / "ball.ply", *icosphere(5))
 
 
-def run_on_pty(*args, cols=120):
-    """Run the CLI with stderr on a pseudo-terminal (stdout a pipe); return (rc, stdout, tty text)."""
-    master, slave = os.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, cols, 0, 0))
-    proc = subprocess.Popen([sys.executable, "-m", "carpal_denoise", *map(str, args)],
-                            stdout=subprocess.PIPE, stderr=slave, stdin=subprocess.DEVNULL)
-    os.close(slave)
-    chunks = []
-    while True:
-        try:
-            data = os.read(master, 65536)
-        except OSError:  # EIO: the child closed its end
-            break
-        if not data:
-            break
-        chunks.append(data)
-    os.close(master)
-    out = proc.stdout.read().decode()
-    proc.wait(60)
-    return proc.returncode, out, b"".join(chunks).decode(errors="replace")
-
-
 def frames(tty: str) -> list[str]:
     """The successive states of the bar line (carriage returns separate redraws)."""
     return [f.strip() for f in re.split(r"[\r\n]+", tty) if f.strip()]
 
 
 def test_run_shows_the_methods_own_progress_on_a_terminal(ball, tmp_path):
-    rc, out, tty = run_on_pty("run", ball, "--noise", "0.5", "--method", "gnf",
+    rc, out, tty = run_cli_on_pty("run", ball, "--noise", "0.5", "--method", "gnf",
                               "--out", tmp_path / "o.ply")
     assert rc == 0, tty
     shown = frames(tty)
@@ -68,20 +42,20 @@ def test_no_bar_on_a_pipe_nor_with_quiet(ball):
     r = subprocess.run([sys.executable, "-m", "carpal_denoise", "run", str(ball), "--noise", "0.5",
                         "--method", "laplacian"], capture_output=True, text=True)
     assert r.returncode == 0 and r.stderr == "" and "Eo_deg" in r.stdout
-    rc, out, tty = run_on_pty("run", ball, "--noise", "0.5", "--method", "laplacian", "--quiet")
+    rc, out, tty = run_cli_on_pty("run", ball, "--noise", "0.5", "--method", "laplacian", "--quiet")
     assert rc == 0 and tty == "" and out == ""
-    rc, out, tty = run_on_pty("info", ball, "--quiet")
+    rc, out, tty = run_cli_on_pty("info", ball, "--quiet")
     assert rc == 0 and tty == "" and "vertices" in out
 
 
 def test_info_shows_its_steps(ball):
-    rc, out, tty = run_on_pty("info", ball)
+    rc, out, tty = run_cli_on_pty("info", ball)
     assert rc == 0 and "faces" in out
     assert any(f.startswith("info:") and "checking 10,242 vertices" in f for f in frames(tty))
 
 
 def test_figures_bar(ball, tmp_path):
-    rc, out, tty = run_on_pty("figures", ball, "--out", tmp_path / "figs", "--noise", "0.5",
+    rc, out, tty = run_cli_on_pty("figures", ball, "--out", tmp_path / "figs", "--noise", "0.5",
                               "--methods", "laplacian")
     assert rc == 0, tty
     shown = frames(tty)
@@ -92,7 +66,7 @@ def test_figures_bar(ball, tmp_path):
 def test_the_bar_is_cleared_before_the_error_line(tmp_path):
     bad = tmp_path / "bad.ply"
     bad.write_bytes(b"ply\nformat ascii 1.0\nelement vertex 3\nend_header\n1 2\n")
-    rc, out, tty = run_on_pty("run", bad, "--noise", "0.5")
+    rc, out, tty = run_cli_on_pty("run", bad, "--noise", "0.5")
     assert rc == 2 and out == ""
     assert "reading bad.ply" in tty  # the bar was up while the file was read
     before, _, after = tty.rpartition("error: ")

@@ -5,17 +5,14 @@ progress bar on a pseudo-terminal (pytest-qt on a real window, real VTK)."""
 from __future__ import annotations
 
 import csv
-import fcntl
 import math
-import os
 import re
-import struct
 import subprocess
 import sys
-import termios
 
 import numpy as np
 import pytest
+from conftest import run_cli_on_pty
 from PySide6.QtCore import QSettings, Qt
 
 from carpal_denoise.app.main_window import MainWindow, ViewerOptions
@@ -195,32 +192,11 @@ def test_session_and_tune_keep_working_with_seeds(qtbot, tmp_path, sphere_path):
     assert win2.table_model.text(r, 0) == "laplacian (2/2 draws)"
 
 
-def _pty_run(args, timeout=180):
-    master, slave = os.openpty()
-    fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 140, 0, 0))
-    proc = subprocess.Popen([sys.executable, "-m", "carpal_denoise", *map(str, args)],
-                            stdout=subprocess.PIPE, stderr=slave, stdin=subprocess.DEVNULL)
-    os.close(slave)
-    chunks = []
-    while True:
-        try:
-            data = os.read(master, 65536)
-        except OSError:
-            break
-        if not data:
-            break
-        chunks.append(data)
-    os.close(master)
-    out = proc.stdout.read().decode()
-    proc.wait(timeout)
-    return proc.returncode, out, b"".join(chunks).decode(errors="replace")
-
-
 def test_script_mode_bar_on_a_terminal_and_none_on_a_pipe(tmp_path, sphere_path):
     out = tmp_path / "m.csv"
     args = ["view", sphere_path, "--methods", "laplacian,ours:default", "--seeds", "2",
             "--metrics-csv", out, "--exit-after-export"]
-    rc, stdout, tty = _pty_run(args)
+    rc, stdout, tty = run_cli_on_pty(*args, cols=140, timeout=180)
     assert rc == 0, tty
     frames = [f.strip() for f in re.split(r"[\r\n]+", tty) if f.strip()]
     assert any(f.startswith("view:") and "reading the mesh" in f for f in frames), frames

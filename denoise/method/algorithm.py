@@ -87,7 +87,7 @@ PARAMS: tuple[Param, ...] = (
           help="smoothness weight beta (auto: 1/d_max of the weighted degree)"),
     Param("balancing", "knight-ruiz", kind="choice", choices=tuple(BALANCERS),
           help="symmetric balancing solver: Knight-Ruiz Newton or Sinkhorn-Knopp"),
-    Param("sinkhorn_tol", 1e-10, 1e-14, 1e-2, scale="log",
+    Param("sinkhorn_tol", 1e-10, 1e-14, 0.5, scale="log",
           help="stop balancing at max |x_i (Kx)_i - 1| <= tol"),
     Param("sinkhorn_maxiter", 1000, 1, 100000, kind="int", scale="log",
           help="balancing iterations at most (Newton steps or Sinkhorn sweeps)"),
@@ -103,6 +103,12 @@ PARAMS: tuple[Param, ...] = (
           help="start the first balancing from the last run's scaling when V is the same input"),
     Param("kernel_tol", None, 1e-6, 10.0, scale="log", optional=True,
           help="rebuild kernel and balancing only after an RMS move of tol x mean edge (None: always)"),
+    Param("kernel_rounds", None, 1, 21, kind="int", optional=True,
+          help="rebuild the kernel only in the first N rounds (1 + feedback_rounds in all); later "
+          "rounds keep the last one (None: every round)"),
+    Param("exact_rows", False, kind="bool",
+          help="W's diagonal = 1 - its off-diagonal row sum, so W 1 = 1 and L 1 = 0 exactly at any "
+          "sinkhorn_tol (L: the graph Laplacian of the weights x_i s_ij x_j)"),
     # extension: the feature-preserving scheme on face normals (method/normals.py)
     Param("scheme", "vertices", kind="choice", choices=("vertices", "face-normals", "auto"),
           help="vertices: Algorithm 1; face-normals: the balanced filter on face normals + "
@@ -152,6 +158,8 @@ PAPER = {
     "cg_maxiter": 1000,
     "motion_tol": None,
     "kernel_tol": None,
+    "kernel_rounds": None,
+    "exact_rows": False,
     "warm_start": False,
     "center": False,
 }
@@ -170,12 +178,15 @@ PRESETS: dict[str, dict] = {
         "normal_sigma": 0.35,
         # stopping rules tied to what can be seen (docs/ours-speed.md): CG stops once
         # the RMS vertex error is below 1 % of the mean edge; the kernel and its
-        # balancing are rebuilt only after the estimate moved 0.3 mean edges (RMS);
-        # balancing to 1e-4 on centered coordinates (a drift of at most beta * 1e-4
-        # times the distance to the centroid per step)
+        # balancing are rebuilt only after the estimate moved 0.3 mean edges (RMS),
+        # and only in the first 3 of the 4 rounds; W's rows sum to 1 exactly
+        # (exact_rows), so a balancing to 0.1 leaves no drift, only weights within
+        # about 10 % of the balanced ones
         "motion_tol": 0.01,
         "kernel_tol": 0.3,
-        "sinkhorn_tol": 1e-4,
+        "kernel_rounds": 3,
+        "exact_rows": True,
+        "sinkhorn_tol": 0.1,
         "warm_start": True,
         "center": True,
         # meshes with creases (read on the noisy input): the face-normal scheme,
@@ -343,7 +354,12 @@ class OursSolver:
         ``kernel_tol`` (``None``: rebuild every step) rebuilds the kernel, its balancing
         and ``A`` only once the RMS move of the estimate since the last build exceeds
         ``kernel_tol * e``; in between
-        a step reuses them with a new right-hand side.  ``warm_start`` starts the first
+        a step reuses them with a new right-hand side.  ``kernel_rounds = N`` (``None``:
+        off) rebuilds only in the first ``N`` rounds; every later step reuses the last
+        operators.  ``exact_rows`` sets the diagonal of ``W`` to one minus its
+        off-diagonal row sum, so that ``W 1 = 1`` however loosely ``sinkhorn_tol`` was
+        met (``L`` is then the graph Laplacian of the weights ``x_i s_ij x_j`` and
+        ``L 1 = 0``: no drift).  ``warm_start`` starts the first
         balancing from the scaling of the last run of this solver when the input and
         the kernel's parameters (``_FIRST_KERNEL``) are the same: that scaling meets
         ``sinkhorn_tol`` on the same kernel, so one product confirms it and the run is
@@ -416,6 +432,8 @@ class OursSolver:
                 # RMS vertex move of u since the kernel was built from u_built
                 dK = np.subtract(u, u_built, out=work.get("dU", (g.n, 3)))
                 reuse = float(np.einsum("ij,ij->", dK, dK)) <= rebuild_at
+            if p["kernel_rounds"] is not None and k >= steps_per_round * int(p["kernel_rounds"]):
+                reuse = True
             if reuse:
                 # the operators of the last rebuild (kernel_every > 1): new b only
                 b, Av = _right_hand_side(ops.A, rhs_src, ops.alpha, ops.beta, work)
@@ -573,8 +591,8 @@ class OursSolver:
             ("s_ext", E + 1), ("A_ext", E + 1), ("K_data", nnz), ("A_data", nnz),
             *((name, (n, 3)) for name in ("ut", "Av", "b", "u0", "u1", "cg_r", "cg_p", "cg_q",
                                           "dU")),
-            *((name, n) for name in ("ones", "degree", "rowsum", "w_diag", "A_diag", "x_prev",
-                                     "moved")),
+            *((name, n) for name in ("ones", "degree", "rowsum", "w_diag", "w_off", "A_diag",
+                                     "x_prev", "moved")),
             *((f"kr_{name}", n) for name in ("x", "kx", "v", "rk", "r0", "inv_v", "v_x", "y",
                                              "z", "p", "tmp", "w")),
         ]:
@@ -647,6 +665,16 @@ class OursSolver:
         w_edges *= np.take(x, g.e1, out=xe, mode="clip")
         w_diag = np.multiply(x, kd, out=work.get("w_diag", n))
         w_diag *= x
+        if p["exact_rows"]:
+            # W's diagonal is 1 minus its off-diagonal row sum: W 1 = 1 and L 1 = 0 exactly
+            # whatever the balancing's tolerance (L is the graph Laplacian of x_i s_ij x_j)
+            # (one product: the off-diagonal row sums of X K X are x (K x) - kd x^2)
+            off = work.get("w_off", n)
+            off.fill(0.0)
+            add_product(K, x, off)
+            off *= x
+            off -= w_diag
+            np.subtract(1.0, off, out=w_diag)
         np.copyto(w_diag, 1.0, where=dead)
         c = alpha + beta
         a_ext = work.get("A_ext", E + 1)

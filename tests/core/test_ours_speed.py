@@ -59,7 +59,7 @@ def test_motion_tol_does_not_stall_many_small_steps():
 
 def test_kernel_tol_reuses_the_operators_until_the_mesh_moved():
     _, N, F = noisy_sphere()
-    params = {**DEFAULT, "warm_start": False}
+    params = {**DEFAULT, "warm_start": False, "kernel_rounds": None}
     solver = OursSolver(F, len(N))
     U_every, info_every = solver.run(N, **{**params, "kernel_tol": None})
     U_never, info_never = solver.run(N, **{**params, "kernel_tol": 10.0})
@@ -102,7 +102,7 @@ def test_warm_start_only_for_the_same_input_and_kernel():
 def test_center_makes_loose_balancing_translation_equivariant():
     _, N, F = noisy_sphere()
     t = np.array([300.0, -200.0, 500.0])
-    loose = {**DEFAULT, "sinkhorn_tol": 1e-4}
+    loose = {**DEFAULT, "sinkhorn_tol": 1e-4, "exact_rows": False}
     solver = OursSolver(F, len(N))
     for center, bound in ((True, 1e-9), (False, None)):
         U = solver.run(N, **{**loose, "center": center})[0]
@@ -182,3 +182,30 @@ def _progress(m, N, F):
             out.append(next(gen))
         except StopIteration:
             return out
+
+
+def test_exact_rows_make_loose_balancing_translation_equivariant():
+    _, N, F = noisy_sphere()
+    t = np.array([300.0, -200.0, 500.0])
+    solver = OursSolver(F, len(N))
+    loose = {**DEFAULT, "sinkhorn_tol": 0.1, "center": False}
+    # W 1 = 1 to rounding whatever the balancing's tolerance, and not without the option
+    for exact, bound in ((True, 1e-12), (False, None)):
+        ops = solver.operators(N, **{**loose, "exact_rows": exact})
+        defect = np.abs(ops.W @ np.ones(len(N)) - 1).max()
+        assert defect < bound if bound else defect > 1e-6
+    U = solver.run(N, **{**loose, "exact_rows": True})[0]
+    Ut = solver.run(N + t, **{**loose, "exact_rows": True})[0]
+    assert np.abs(Ut - t - U).max() < 1e-9
+    # the rule changes the weights by about the tolerance only: the result stays close
+    U_tight = solver.run(N, **{**loose, "exact_rows": True, "sinkhorn_tol": 1e-8})[0]
+    assert np.sqrt(((U - U_tight) ** 2).sum(axis=1).mean()) < 0.05 * mean_edge(N, F)
+
+
+def test_kernel_rounds_keep_the_last_operators_in_later_rounds():
+    _, N, F = noisy_sphere()
+    params = {**DEFAULT, "warm_start": False, "kernel_tol": None, "kernel_rounds": 2}
+    info = OursSolver(F, len(N)).run(N, **params)[1]
+    per_round = params["outer_iterations"]
+    built = [r["kernel_built"] for r in info["records"]]
+    assert all(built[:2 * per_round]) and not any(built[2 * per_round:])

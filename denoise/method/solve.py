@@ -29,7 +29,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg.blas import daxpy, dscal
+from scipy.linalg.blas import daxpy, ddot, dscal
 
 try:  # the kernels behind scipy's CSR products (Y += A X), for products into a buffer
     from scipy.sparse._sparsetools import csr_matvec as _csr_matvec
@@ -404,7 +404,34 @@ def cg_block_steps(
     def unconverged(rr_cols):
         return bool(np.any(np.sqrt(rr_cols) > bound)) and not rr_cols.sum() <= ftol2
 
-    while unconverged(rr_cols) and it < maxiter:
+    if ftol is not None:
+        # plain inner product: one BLAS dot per update on the flat blocks; the per-column
+        # bounds are checked only once the whole residual could meet all of them
+        q = Q.reshape(-1)
+        bound2 = float((bound**2).sum())
+        rr = float(rr_cols.sum())
+        done = not unconverged(rr_cols)
+        while not done and it < maxiter:
+            it += 1
+            Q.fill(0.0)
+            add_product(A, P, Q)
+            pq = ddot(p, q)
+            if not pq > 0:
+                break
+            a = rr / pq
+            daxpy(p, x, a=a)
+            daxpy(q, r, a=-a)
+            rr_new = ddot(r, r)
+            dscal(rr_new / rr, p)
+            daxpy(r, p)
+            rr = rr_new
+            done = rr <= ftol2 or (rr <= bound2 and not unconverged(cols.dots(R, R)))
+            if callback is not None:
+                callback(X)
+            if yield_every and it % yield_every == 0 and not done:
+                yield it
+        rr_cols = cols.dots(R, R)
+    while unconverged(rr_cols) and it < maxiter and ftol is None:
         it += 1
         Q.fill(0.0)
         add_product(A, P, Q)
@@ -429,5 +456,5 @@ def cg_block_steps(
     else:
         rnorm = np.sqrt(rr_cols)
     rel = np.divide(rnorm, bnorm, out=rnorm.copy(), where=bnorm > 0)
-    converged = not unconverged(rr_cols)
+    converged = done if ftol is not None else not unconverged(rr_cols)
     return X, CGInfo(it, rel, converged)

@@ -74,7 +74,8 @@ PARAMS: tuple[Param, ...] = (
     Param("bandwidth_scale", 1.0, 1e-3, 1e3, scale="log",
           help="multiplier on h (the slider), applied to the rule or the explicit value"),
     Param("kernel", "position", kind="choice", choices=tuple(KERNELS),
-          help="position: Eq. 10; position-normal also weighs vertex-normal differences"),
+          help="position: Eq. 10; position-normal also weighs vertex-normal differences; normal: "
+          "the normal term alone (h = inf)"),
     Param("normal_sigma", 0.5, 0.01, 2.0, scale="log",
           help="width of the normal term of the position-normal kernel"),
     Param("rhs", "input", kind="choice", choices=("input", "previous"),
@@ -174,15 +175,15 @@ PRESETS: dict[str, dict] = {
         "alpha": 0.0,
         "beta": 4.0,
         "feedback_rounds": 3,
-        "kernel": "position-normal",
+        "kernel": "normal",  # the position term of position-normal rounds to 1 with paper-sum h
         "normal_sigma": 0.35,
         # stopping rules tied to what can be seen (docs/ours-speed.md): CG stops once
-        # the RMS vertex error is below 1 % of the mean edge; the kernel and its
+        # the RMS vertex error is below 2 % of the mean edge; the kernel and its
         # balancing are rebuilt only after the estimate moved 0.3 mean edges (RMS),
         # and only in the first 3 of the 4 rounds; W's rows sum to 1 exactly
         # (exact_rows), so a balancing to 0.1 leaves no drift, only weights within
         # about 10 % of the balanced ones
-        "motion_tol": 0.01,
+        "motion_tol": 0.02,
         "kernel_tol": 0.3,
         "kernel_rounds": 3,
         "exact_rows": True,
@@ -414,6 +415,11 @@ class OursSolver:
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
+        mean_edge = None  # of the input, for the rules tied to it (motion_tol, kernel_tol)
+        if p["motion_tol"] is not None or p["kernel_tol"] is not None:
+            mean_edge = float(g.edge_lengths_t(
+                np.ascontiguousarray(v.T), out=work.get("lengths", g.n_edges),
+                work=(work.get("gather_a", g.n_edges), work.get("gather_b", g.n_edges))).mean())
         ftol = None  # CG's bound on the whole residual, from motion_tol (set at k = 0)
         rebuild_at = None  # RMS move since the last kernel that triggers a new one
         u_built = None  # the estimate the last kernel was built from (kernel_tol)
@@ -448,11 +454,9 @@ class OursSolver:
                     # A = I + c L with L positive semidefinite, so |e| <= |r| for the error
                     # e of a solve: an RMS residual per vertex of tol * mean edge (of the
                     # input, the edge lengths of u^(0) = v) bounds the RMS vertex error
-                    mean_edge = float(work.get("lengths", g.n_edges).mean())
                     ftol = float(p["motion_tol"]) * mean_edge * np.sqrt(g.n)
                 if p["kernel_tol"] is not None:
                     if k == 0:
-                        mean_edge = float(work.get("lengths", g.n_edges).mean())
                         rebuild_at = g.n * (float(p["kernel_tol"]) * mean_edge) ** 2
                     u_built = work.get("u_built", (g.n, 3))
                     np.copyto(u_built, u)
@@ -618,16 +622,19 @@ class OursSolver:
         kd = 1.0 if p["self_loops"] else 0.0
         ut = work.get("ut", (3, n))  # (3, n): the kernel gathers along contiguous rows
         np.copyto(ut, U.T)
-        lengths = g.edge_lengths_t(ut, out=work.get("lengths", E),
-                                   work=(work.get("gather_a", E), work.get("gather_b", E)))
-        yield "edge lengths"
-        if p["bandwidth"] is not None:
-            h = float(p["bandwidth"])
+        if p["kernel"] == "normal":  # no position term: neither lengths nor bandwidth
+            lengths, h = None, np.inf
         else:
-            h = bandwidth(g, lengths, p["bandwidth_rule"], work)
-        h *= float(p["bandwidth_scale"])
-        yield "bandwidth"
-        if p["kernel"] == "position-normal":
+            lengths = g.edge_lengths_t(ut, out=work.get("lengths", E),
+                                       work=(work.get("gather_a", E), work.get("gather_b", E)))
+            yield "edge lengths"
+            if p["bandwidth"] is not None:
+                h = float(p["bandwidth"])
+            else:
+                h = bandwidth(g, lengths, p["bandwidth_rule"], work)
+            h *= float(p["bandwidth_scale"])
+            yield "bandwidth"
+        if p["kernel"] in ("position-normal", "normal"):
             for _ in g.prepare_normals():  # first use only
                 yield "normals"
         # s in the first E entries of the fill buffer of K

@@ -59,6 +59,7 @@ BANDWIDTH_RULES = {
 KERNELS = {
     "position": "exp(-|u_i - u_j|^2 / 2h^2) (Eq. 10)",
     "position-normal": "Eq. 10 times exp(-|n_i - n_j|^2 / 2 sigma_n^2), n the vertex normals",
+    "normal": "exp(-|n_i - n_j|^2 / 2 sigma_n^2) alone (position-normal with h = inf)",
 }
 
 
@@ -542,9 +543,10 @@ def edge_similarity(
         Bandwidth.  ``h = 0`` is the limit ``h -> 0``: 1 for zero-length edges, 0 else.
     lengths : numpy.ndarray, optional
         Edge lengths of ``U`` if already computed.
-    kernel : {'position', 'position-normal'}
+    kernel : {'position', 'position-normal', 'normal'}
         ``position-normal`` multiplies by ``exp(-|n_i - n_j|^2 / (2 normal_sigma^2))``
-        with ``n`` the unit vertex normals of ``U`` (an extension, not in the paper).
+        with ``n`` the unit vertex normals of ``U`` (an extension, not in the paper);
+        ``normal`` is that factor alone (``h`` and ``lengths`` unused).
     normal_sigma : float
         Width of the normal term.
     out : numpy.ndarray, shape (E,), optional
@@ -557,23 +559,28 @@ def edge_similarity(
     """
     if kernel not in KERNELS:
         raise ValueError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
-    if lengths is None:
-        lengths = graph.edge_lengths(U)
-    s = np.empty(len(lengths)) if out is None else out
-    if h > 0 and np.isfinite(h):
-        # exp(-z^2 / 2), z = l / h; the factor -0.5 is exact, so this rounds as -0.5 z z
-        np.divide(lengths, h, out=s)
-        s *= s
-        s *= -0.5
-        np.exp(s, out=s)
-    elif h > 0:  # infinite bandwidth
-        s.fill(1.0)
-    else:
-        np.equal(lengths, 0, out=s, casting="unsafe")
-    if kernel == "position-normal":
-        Nt = graph.vertex_normals_t(np.ascontiguousarray(np.asarray(U, dtype=np.float64).T))
-        q = graph.edge_lengths_t(Nt)  # |n_i - n_j| per edge
-        q *= q
-        q *= -0.5 / normal_sigma**2
-        s *= np.exp(q, out=q)
+    if kernel != "normal":
+        if lengths is None:
+            lengths = graph.edge_lengths(U)
+        s = np.empty(len(lengths)) if out is None else out
+        if h > 0 and np.isfinite(h):
+            # exp(-z^2 / 2), z = l / h; the factor -0.5 is exact, so this rounds as -0.5 z z
+            np.divide(lengths, h, out=s)
+            s *= s
+            s *= -0.5
+            np.exp(s, out=s)
+        elif h > 0:  # infinite bandwidth
+            s.fill(1.0)
+        else:
+            np.equal(lengths, 0, out=s, casting="unsafe")
+        if kernel == "position":
+            return s
+    Nt = graph.vertex_normals_t(np.ascontiguousarray(np.asarray(U, dtype=np.float64).T))
+    q = graph.edge_lengths_t(Nt)  # |n_i - n_j| per edge
+    q *= q
+    q *= -0.5 / normal_sigma**2
+    if kernel == "normal":
+        s = np.empty(graph.n_edges) if out is None else out
+        return np.exp(q, out=s)
+    s *= np.exp(q, out=q)
     return s

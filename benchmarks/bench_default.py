@@ -53,9 +53,16 @@ BEFORE_OVERRIDES = {"motion_tol": None, "kernel_tol": None, "sinkhorn_tol": 1e-1
                     "warm_start": False, "center": False}
 
 
+#: ``default`` as the previous session left it (commit 8eb83fb): the stopping rules, but
+#: the position-normal kernel rebuilt in every round and a balancing to 1e-4 without
+#: exact row sums (the new code with these values: the same up to rounding in CG).
+PREVIOUS_OVERRIDES = {"motion_tol": 0.01, "kernel_tol": 0.3, "sinkhorn_tol": 1e-4,
+                      "kernel": "position-normal", "kernel_rounds": None, "exact_rows": False}
+
+
 def _settings():
-    return [("paper", "paper", {}), ("before", "default", BEFORE_OVERRIDES),
-            ("default", "default", {})]
+    return [("paper", "paper", {}), ("before", "default", {**PREVIOUS_OVERRIDES, **BEFORE_OVERRIDES}),
+            ("previous", "default", PREVIOUS_OVERRIDES), ("default", "default", {})]
 
 
 def child(path: str, repeats: int, level: float) -> dict:
@@ -75,7 +82,7 @@ def child(path: str, repeats: int, level: float) -> dict:
     cpu = {name: [] for name, _, _ in settings}
     out = {}
     for r in range(repeats):
-        order = settings[r % 3:] + settings[:r % 3]
+        order = settings[r % len(settings):] + settings[:r % len(settings)]
         for name, preset, over in order:
             c0, t0 = time.process_time(), time.perf_counter()
             res = m.run(N, F, preset=preset, topology=topo, **over)
@@ -123,7 +130,7 @@ def quality() -> None:
     print("| setting | Eo@0.5 | Eo@0.7 | " + " | ".join(f"{b} 0.5 / 0.7" for b in BONES)
           + " | CPU s, 24 runs |")
     print("|---" * (4 + len(BONES)) + "|")
-    for name in ("before", "default"):
+    for name in ("before", "previous", "default"):
         per_bone = " | ".join(f"{statistics.fmean(eo[(name, 0.5, b)]):.3f} / "
                               f"{statistics.fmean(eo[(name, 0.7, b)]):.3f}" for b in BONES)
         print(f"| {name} | {statistics.fmean(eo[(name, 0.5)]):.4f} | "

@@ -166,7 +166,8 @@ def test_cg_residual_bound_in_the_method():
 
 # --------------------------------------------------------- dense reference
 def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=True,
-                    alpha=None, beta=None, rounds=0):
+                    alpha=None, beta=None, rounds=0, kernel="position", sigma=0.35,
+                    kernel_rounds=None):
     """Algorithm 1 with dense numpy arrays, a loop per vertex and a direct solve."""
     n = len(V)
     Adj = np.zeros((n, n), bool)
@@ -179,26 +180,41 @@ def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=Tr
     for k in range(iters * (1 + rounds)):
         if k and k % iters == 0:
             data = data + (v - u)
-        D = np.linalg.norm(u[:, None] - u[None], axis=2)
-        mads = np.array([np.median(np.abs(D[i, Adj[i]] - np.median(D[i, Adj[i]])))
-                         for i in range(n)])
-        h = {"paper-sum": 1.4826 * mads.sum(), "mean": 1.4826 * mads.mean(),
-             "mean-edge": D[np.triu(Adj)].mean()}[rule]
-        S = np.where(Adj, np.exp(-(D**2) / (2 * h * h)), 0.0)
-        K = (S + S.T) / 2 + (np.eye(n) if self_loops else 0)
-        x = np.ones(n)
-        for _ in range(100000):  # plain symmetric Sinkhorn to machine precision
-            x = np.sqrt(x / (K @ x))
-            if np.abs(x * (K @ x) - 1).max() < 1e-14:
-                break
-        W = x[:, None] * K * x[None]
-        L = np.eye(n) - W
-        d = S.sum(axis=1)
-        a = 1 / d.min() if alpha is None else alpha
-        b = 1 / d.max() if beta is None else beta
+        if kernel_rounds is None or k < iters * kernel_rounds:  # else: the last operators
+            L, a, b = _dense_operators(u, F, Adj, rule, self_loops, alpha, beta, kernel, sigma)
         base = data if (rhs == "input" or k % iters == 0) else u
         u = np.linalg.solve(np.eye(n) + (a + b) * L, (np.eye(n) + a * L) @ base)
     return u
+
+
+def _dense_operators(u, F, Adj, rule, self_loops, alpha, beta, kernel, sigma):
+    """``(L, alpha, beta)`` of one outer iteration at ``u``, dense."""
+    n = len(u)
+    D = np.linalg.norm(u[:, None] - u[None], axis=2)
+    mads = np.array([np.median(np.abs(D[i, Adj[i]] - np.median(D[i, Adj[i]])))
+                     for i in range(n)])
+    h = {"paper-sum": 1.4826 * mads.sum(), "mean": 1.4826 * mads.mean(),
+         "mean-edge": D[np.triu(Adj)].mean()}[rule]
+    S = np.where(Adj, np.exp(-(D**2) / (2 * h * h)), 0.0)
+    if kernel == "normal":  # area-weighted unit vertex normals, their differences
+        cross = np.cross(u[F[:, 1]] - u[F[:, 0]], u[F[:, 2]] - u[F[:, 0]])
+        nv = np.zeros((n, 3))
+        for c in range(3):
+            np.add.at(nv, F[:, c], cross)
+        nv /= np.linalg.norm(nv, axis=1, keepdims=True)
+        Dn = np.linalg.norm(nv[:, None] - nv[None], axis=2)
+        S = np.where(Adj, np.exp(-(Dn**2) / (2 * sigma * sigma)), 0.0)
+    K = (S + S.T) / 2 + (np.eye(n) if self_loops else 0)
+    x = np.ones(n)
+    for _ in range(100000):  # plain symmetric Sinkhorn to machine precision
+        x = np.sqrt(x / (K @ x))
+        if np.abs(x * (K @ x) - 1).max() < 1e-14:
+            break
+    W = x[:, None] * K * x[None]
+    d = S.sum(axis=1)
+    a = 1 / d.min() if alpha is None else alpha
+    b = 1 / d.max() if beta is None else beta
+    return np.eye(n) - W, a, b
 
 
 @pytest.mark.parametrize("params", [
@@ -207,6 +223,8 @@ def dense_reference(V, F, *, iters, rule="paper-sum", rhs="input", self_loops=Tr
     dict(iters=2, rule="mean", self_loops=False, alpha=0.5, beta=3.0),
     dict(iters=2, rule="mean-edge", rhs="previous", alpha=0.0, beta=2.0, rounds=2),
     dict(iters=2, rule="paper-sum", rhs="input", beta=4.0, rounds=1),
+    dict(iters=2, rhs="previous", alpha=0.0, beta=3.0, rounds=2, kernel="normal", sigma=0.5,
+         kernel_rounds=2),
 ])
 def test_sparse_equals_dense_reference(params):
     V, N, F = noisy_sphere(sub=1, level=0.5, seed=7)
@@ -215,7 +233,8 @@ def test_sparse_equals_dense_reference(params):
         N, F, outer_iterations=params["iters"], bandwidth_rule=params.get("rule", "paper-sum"),
         rhs=params.get("rhs", "input"), self_loops=params.get("self_loops", True),
         alpha=params.get("alpha"), beta=params.get("beta"), cg_tol=1e-13, sinkhorn_tol=1e-13,
-        feedback_rounds=params.get("rounds", 0))
+        feedback_rounds=params.get("rounds", 0), kernel=params.get("kernel", "position"),
+        normal_sigma=params.get("sigma", 0.5), kernel_rounds=params.get("kernel_rounds"))
     assert np.abs(U - N).max() > 1e-3  # it moved (the comparison means something)
     np.testing.assert_allclose(U, ref, atol=1e-9 * np.abs(N).max())
 

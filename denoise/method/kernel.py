@@ -36,6 +36,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.method.solve import add_product
 
 __all__ = [
     "BANDWIDTH_RULES",
@@ -339,14 +340,20 @@ class KernelGraph:
         every step is a 1-D gather, a 1-D product or a sparse product.
         """
         f0, f1, f2, incidence = self._faces
-        a = [row[f1] - row[f0] for row in Ut]
-        b = [row[f2] - row[f0] for row in Ut]
-        N = np.empty((3, self.n))
+        m = len(f0)
+        a, b, t = np.empty((3, m)), np.empty((3, m)), np.empty(m)
+        for c, row in enumerate(Ut):  # edge vectors of every face, coordinate-major
+            np.take(row, f0, out=t, mode="clip")
+            np.subtract(np.take(row, f1, out=a[c], mode="clip"), t, out=a[c])
+            np.subtract(np.take(row, f2, out=b[c], mode="clip"), t, out=b[c])
+        cross = np.empty((m, 3))  # face rows: one 3-column product sums them at the corners
         for c in range(3):
             i, j = (c + 1) % 3, (c + 2) % 3
-            cross = a[i] * b[j]
-            cross -= a[j] * b[i]
-            N[c] = incidence @ cross
+            np.multiply(a[i], b[j], out=cross[:, c])
+            cross[:, c] -= np.multiply(a[j], b[i], out=t)
+        rows = np.zeros((self.n, 3))
+        add_product(incidence, cross, rows)
+        N = np.ascontiguousarray(rows.T)
         norm = np.sqrt(np.einsum("ij,ij->j", N, N))
         np.divide(N, norm, out=N, where=norm > 0)
         N[:, norm == 0] = 0.0
@@ -369,10 +376,11 @@ class KernelGraph:
         yield
         m = len(FL)
         # face -> corner rows have exactly 3 entries each: that CSR needs no sorting,
-        # and its transpose (CSC, vertex x face) is the incidence matrix
+        # and its transpose (vertex x face, as CSR for products with (m, 3) blocks) is
+        # the incidence matrix
         faces = sp.csr_matrix((np.ones(3 * m), FL.ravel(), np.arange(0, 3 * m + 1, 3)),
                               shape=(m, self.n))
-        incidence = faces.T
+        incidence = faces.T.tocsr()
         yield
         cols = [np.ascontiguousarray(FL[:, k], dtype=np.intp) for k in range(3)]
         self._face_arrays = (cols[0], cols[1], cols[2], incidence)

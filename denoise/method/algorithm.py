@@ -424,6 +424,7 @@ class OursSolver:
         rebuild_at = None  # RMS move since the last kernel that triggers a new one
         u_built = None  # the estimate the last kernel was built from (kernel_tol)
         ops = None
+        known_Au = None  # A u of the current operators, from the last solve's residual
         for k in range(n_outer):
             t0, c0 = time.perf_counter(), time.process_time()
             step = k % steps_per_round
@@ -440,9 +441,15 @@ class OursSolver:
                 reuse = float(np.einsum("ij,ij->", dK, dK)) <= rebuild_at
             if p["kernel_rounds"] is not None and k >= steps_per_round * int(p["kernel_rounds"]):
                 reuse = True
-            if reuse:
+            r0 = None
+            if reuse and known_Au is not None and ops.alpha == 0:
+                # same operators, b = rhs (alpha = 0) and A u known: no product
+                b = rhs_src
+                r0 = np.subtract(b, known_Au, out=work.get("Av", (g.n, 3)))
+            elif reuse:
                 # the operators of the last rebuild (kernel_every > 1): new b only
                 b, Av = _right_hand_side(ops.A, rhs_src, ops.alpha, ops.beta, work)
+            if reuse:
                 binfo = BalanceInfo(0, 0, ops.balance_info.residual, ops.balance_info.converged,
                                     ops.balance_info.zero_rows)
             else:
@@ -469,13 +476,19 @@ class OursSolver:
                 binfo = ops.balance_info
             # CG starts at u; when the right-hand side was made from u itself, the
             # initial residual b - A u is already known (written over A u)
-            r0 = np.subtract(b, Av, out=Av) if rhs_src is u else None
+            if r0 is None and rhs_src is u:
+                r0 = np.subtract(b, Av, out=Av)
             solve = cg_block_steps(ops.A, b, u, R0=r0, overwrite_r0=True,
                                    rtol=float(p["cg_tol"]), ftol=ftol, maxiter=int(p["cg_maxiter"]),
                                    yield_every=1, work=work, x_name=f"u{k % 2}",
                                    true_residual=p["motion_tol"] is None)
             u_new, cinfo = yield from self._throttle(solve, clock, (k + 0.5) / n_outer,
                                                      f"{where}: CG it", run)
+            # motion_tol: CG left its recursive residual b - A u_new in r0, so A u_new is
+            # known for the next step on the same operators (rounding aside)
+            known_Au = None
+            if r0 is not None and p["motion_tol"] is not None:
+                known_Au = np.subtract(b, r0, out=work.get("Au", (g.n, 3)))
             dU = np.subtract(u_new, u, out=work.get("dU", (g.n, 3)))
             moved = np.einsum("ij,ij->i", dU, dU, out=work.get("moved", g.n))
             change = float(np.sqrt(moved.max()))
@@ -593,8 +606,8 @@ class OursSolver:
         for name, shape in [
             *((name, E) for name in ("lengths", "gather_a", "gather_b", "w_edges")),
             ("s_ext", E + 1), ("A_ext", E + 1), ("K_data", nnz), ("A_data", nnz),
-            *((name, (n, 3)) for name in ("ut", "Av", "b", "u0", "u1", "cg_r", "cg_p", "cg_q",
-                                          "dU")),
+            *((name, (n, 3)) for name in ("ut", "Av", "Au", "b", "u0", "u1", "cg_r", "cg_p",
+                                          "cg_q", "dU")),
             *((name, n) for name in ("ones", "degree", "rowsum", "w_diag", "w_off", "A_diag",
                                      "x_prev", "moved")),
             *((f"kr_{name}", n) for name in ("x", "kx", "v", "rk", "r0", "inv_v", "v_x", "y",

@@ -9,7 +9,14 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from carpal_denoise.mesh.topology import Topology, face_areas, face_normals, triangle_quality
+from carpal_denoise.mesh.topology import (
+    Topology,
+    _cross,
+    _unit,
+    face_areas,
+    face_normals,
+    triangle_quality,
+)
 from carpal_denoise.mesh.validate import MeshError
 
 __all__ = [
@@ -30,14 +37,21 @@ def face_angle_error(V: np.ndarray, U: np.ndarray, F: np.ndarray) -> np.ndarray:
 
     A degenerate face (zero normal) on either side counts as 90 degrees.
     """
-    c = np.einsum("ij,ij->i", face_normals(V, F), face_normals(U, F))
+    return _angles(face_normals(V, F), face_normals(U, F))
+
+
+def _angles(NV: np.ndarray, NU: np.ndarray) -> np.ndarray:
+    c = np.einsum("ij,ij->i", NV, NU)
     return np.degrees(np.arccos(np.clip(c, -1.0, 1.0)))
 
 
 def face_normal_error(V: np.ndarray, U: np.ndarray, F: np.ndarray) -> float:
     """``Ef``: area-weighted mean of ``|n(t) - n(t_hat)|`` with the result's areas (Eq. 21)."""
-    diff = np.linalg.norm(face_normals(V, F) - face_normals(U, F), axis=1)
-    area = face_areas(U, F)
+    return _normal_error(face_normals(V, F), face_normals(U, F), face_areas(U, F))
+
+
+def _normal_error(NV: np.ndarray, NU: np.ndarray, area: np.ndarray) -> float:
+    diff = np.linalg.norm(NV - NU, axis=1)
     total = area.sum()
     if total <= 0:
         return float(diff.mean())
@@ -49,7 +63,10 @@ def mean_quality(U: np.ndarray, F: np.ndarray) -> float:
 
     Faces with zero area are left out (their ratio is infinite); if all are, ``inf``.
     """
-    q = triangle_quality(U, F)
+    return _mean_finite(triangle_quality(U, F))
+
+
+def _mean_finite(q: np.ndarray) -> float:
     q = q[np.isfinite(q)]
     return float(q.mean()) if len(q) else float("inf")
 
@@ -109,14 +126,16 @@ def compute_metrics(
     """
     U = np.asarray(U, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    Q = mean_quality(U, F)
+    CU = _cross(U, F)  # the result's area vectors, shared by Q, Eo and Ef
+    Q = _mean_finite(triangle_quality(U, F, cross=CU))
     nan = float("nan")
     if V_clean is None:
         return Metrics(nan, nan, Q, nan, nan, nan, nan)
     V = np.asarray(V_clean, dtype=np.float64)
     if V.shape != U.shape:
         raise MeshError(f"clean mesh has shape {V.shape}, result has shape {U.shape}")
-    angles = face_angle_error(V, U, F)
+    NV, NU = _unit(_cross(V, F)), _unit(CU)
+    angles = _angles(NV, NU)
     dist = vertex_distance(V, U)
     diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) or 1.0
     if closed is None:
@@ -129,7 +148,7 @@ def compute_metrics(
             vol_change = (signed_volume(U, F) - v0) / abs(v0)
     return Metrics(
         Eo_deg=float(angles.mean()),
-        Ef=face_normal_error(V, U, F),
+        Ef=_normal_error(NV, NU, 0.5 * np.linalg.norm(CU, axis=1)),
         Q=Q,
         mean_dist=float(dist.mean() / diag),
         hausdorff=float(dist.max() / diag),

@@ -23,8 +23,8 @@ __all__ = [
 
 def _cross(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unnormalised face normals: ``(v1 - v0) x (v2 - v0)``, twice the area vector."""
-    v0 = V[F[:, 0]]
-    return np.cross(V[F[:, 1]] - v0, V[F[:, 2]] - v0)
+    v0 = np.take(V, F[:, 0], axis=0)
+    return np.cross(np.take(V, F[:, 1], axis=0) - v0, np.take(V, F[:, 2], axis=0) - v0)
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
@@ -56,15 +56,16 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     return _unit(N)
 
 
-def triangle_quality(V: np.ndarray, F: np.ndarray) -> np.ndarray:
+def triangle_quality(V: np.ndarray, F: np.ndarray, *, cross: np.ndarray | None = None) -> np.ndarray:
     """Circumradius over shortest edge per face (``1/sqrt(3)`` for an equilateral triangle).
 
-    Faces with zero area or a zero-length edge get ``inf``.
+    Faces with zero area or a zero-length edge get ``inf``.  ``cross``: the faces' area
+    vectors ``(v1 - v0) x (v2 - v0)`` if already computed.
     """
     a = np.linalg.norm(V[F[:, 1]] - V[F[:, 2]], axis=1)
     b = np.linalg.norm(V[F[:, 2]] - V[F[:, 0]], axis=1)
     c = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)
-    area4 = 2.0 * np.linalg.norm(_cross(V, F), axis=1)  # 4 * area
+    area4 = 2.0 * np.linalg.norm(_cross(V, F) if cross is None else cross, axis=1)  # 4 * area
     shortest = np.minimum(np.minimum(a, b), c)
     with np.errstate(divide="ignore", invalid="ignore"):
         q = (a * b * c) / area4 / shortest
@@ -104,10 +105,11 @@ class Topology:
     def _half_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Undirected edges (sorted pairs), the edge of each face side and use counts."""
         F = self.F
-        sides = np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]])
-        sides.sort(axis=1)
-        keep = sides[:, 0] != sides[:, 1]  # a repeated index is no edge
-        key = sides[:, 0] * self.n_vertices + sides[:, 1]
+        first = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
+        second = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+        low, high = np.minimum(first, second), np.maximum(first, second)
+        keep = low != high  # a repeated index is no edge
+        key = low * self.n_vertices + high
         key = np.where(keep, key, -1)
         uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
         valid = uniq >= 0

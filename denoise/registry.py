@@ -26,6 +26,7 @@ first use; one that fails to load is reported by :func:`load_errors` and a
 
 from __future__ import annotations
 
+import contextvars
 import json
 import math
 import multiprocessing
@@ -53,6 +54,7 @@ __all__ = [
     "load_errors",
     "PluginWarning",
     "ENTRY_POINT_GROUP",
+    "estimates_wanted",
 ]
 
 _KINDS = ("float", "int", "bool", "choice")
@@ -180,6 +182,18 @@ class Progress:
     message: str = ""
     iteration: int | None = None
     estimate: np.ndarray | None = field(default=None, compare=False, repr=False)
+
+
+_ESTIMATES = contextvars.ContextVar("carpal_denoise_estimates", default=True)
+
+
+def estimates_wanted() -> bool:
+    """Whether the consumer of the running generator can see ``Progress.estimate``.
+
+    ``False`` while :meth:`Method.run` drains a run without a callback (no one sees the
+    progress), so a method may skip copying its current vertices; ``True`` otherwise.
+    """
+    return _ESTIMATES.get()
 
 
 @dataclass
@@ -341,15 +355,24 @@ class Method:
         callback: Callable[[Progress], Any] | None = None,
         **overrides,
     ) -> Result:
-        """Run to completion; ``callback(progress)`` is called at every step."""
+        """Run to completion; ``callback(progress)`` is called at every step.
+
+        Without a callback no one sees the progress: :func:`estimates_wanted` is then
+        ``False`` inside the run.
+        """
         gen = self.steps(V, F, preset=preset, topology=topology, **overrides)
-        while True:
-            try:
-                progress = next(gen)
-            except StopIteration as stop:
-                return stop.value
-            if callback is not None:
-                callback(progress)
+        token = _ESTIMATES.set(callback is not None)
+        try:
+            while True:
+                try:
+                    progress = next(gen)
+                except StopIteration as stop:
+                    return stop.value
+                if callback is not None:
+                    callback(progress)
+        finally:
+            _ESTIMATES.reset(token)
+            gen.close()
 
 
 ENTRY_POINT_GROUP = "carpal_denoise.methods"

@@ -58,7 +58,7 @@ from carpal_denoise.method.normals import (
     use_face_scheme,
 )
 from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
-from carpal_denoise.registry import Method, Param, Progress
+from carpal_denoise.registry import Method, Param, Progress, estimates_wanted
 
 __all__ = ["OursSolver", "denoise", "OURS", "PARAMS", "PRESETS"]
 
@@ -368,7 +368,8 @@ class OursSolver:
 
         Intermediate estimates: at the end of an outer iteration (not the last), at
         most every :attr:`estimate_seconds`, the Progress carries ``estimate``, the
-        current vertices as a new ``(n, 3)`` array in mesh order.
+        current vertices as a new ``(n, 3)`` array in mesh order -- unless
+        :func:`~carpal_denoise.registry.estimates_wanted` says no one can see it.
         """
         p = self._params(params)
         V = np.asarray(V, dtype=np.float64)
@@ -514,7 +515,7 @@ class OursSolver:
             records.append(rec)
             now = clock[0] = time.perf_counter()
             estimate = None
-            if k + 1 < n_outer and now - shown >= self.estimate_seconds:
+            if k + 1 < n_outer and now - shown >= self.estimate_seconds and estimates_wanted():
                 shown = now
                 estimate = V.copy()
                 estimate[g.active] = u if shift is None else u + shift

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from conftest import icosphere
 
-from carpal_denoise import Topology, add_noise, get_method
+from carpal_denoise import Progress, Topology, add_noise, get_method
 from carpal_denoise.method import algorithm
 from carpal_denoise.method.algorithm import PAPER, PRESETS, OursSolver
 
@@ -209,3 +209,35 @@ def test_kernel_rounds_keep_the_last_operators_in_later_rounds():
     per_round = params["outer_iterations"]
     built = [r["kernel_built"] for r in info["records"]]
     assert all(built[:2 * per_round]) and not any(built[2 * per_round:])
+
+
+def test_estimates_only_where_someone_can_see_them(monkeypatch):
+    from carpal_denoise.registry import Method, estimates_wanted, register, unregister
+
+    seen_flags = []
+
+    def iterate(V, F, *, topology):
+        seen_flags.append(estimates_wanted())
+        yield Progress(0.5, "half")
+        return V.copy(), {}
+
+    register(Method(name="probe-estimates", label="probe", summary="", iterate=iterate))
+    try:
+        _, N, F = noisy_sphere()
+        probe = get_method("probe-estimates")
+        probe.run(N, F)  # nobody looks
+        probe.run(N, F, callback=lambda p: None)
+        list(probe.steps(N, F))
+        assert seen_flags[-3:] == [False, True, True]  # (a warm-up run may come first)
+    finally:
+        unregister("probe-estimates")
+    assert estimates_wanted()  # reset after the run
+    # ours gives estimates to a consumer, none when nobody looks
+    monkeypatch.setattr(OursSolver, "estimate_seconds", 0.0)
+    ours = get_method("ours")
+    shown = []
+    ours.run(N, F, preset="default", scheme="vertices", callback=shown.append)
+    assert sum(p.estimate is not None for p in shown) == 23  # every outer iteration but the last
+    monkeypatch.setattr(algorithm, "estimates_wanted", lambda: False)
+    gen = ours.steps(N, F, preset="default", scheme="vertices")
+    assert all(p.estimate is None for p in gen)

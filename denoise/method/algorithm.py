@@ -435,13 +435,12 @@ class OursSolver:
             # rhs: the round's data in every step ('input') or only in its first step
             rhs_src = data if (p["rhs"] == "input" or first) else u
             where = f"outer {k + 1}/{n_outer}"
-            reuse = False
-            if rebuild_at is not None:
+            # kernel_rounds: past them every step keeps the last operators
+            reuse = p["kernel_rounds"] is not None and k >= steps_per_round * int(p["kernel_rounds"])
+            if rebuild_at is not None and not reuse:
                 # RMS vertex move of u since the kernel was built from u_built
                 dK = np.subtract(u, u_built, out=work.get("dU", (g.n, 3)))
                 reuse = float(np.einsum("ij,ij->", dK, dK)) <= rebuild_at
-            if p["kernel_rounds"] is not None and k >= steps_per_round * int(p["kernel_rounds"]):
-                reuse = True
             r0 = None
             if reuse and known_Au is not None and ops.alpha == 0:
                 # same operators, b = rhs (alpha = 0) and A u known: no product

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import os
 
-__all__ = ["limit_blas_threads", "product_threads"]
+__all__ = ["keep_freed_memory", "limit_blas_threads", "product_threads"]
 
 #: Environment variable: threads for the large sparse products of ``ours`` (default: up to 2).
 THREADS_ENV = "CARPAL_DENOISE_THREADS"
@@ -33,6 +33,38 @@ def limit_blas_threads() -> int:
     except ImportError:
         pass
     return count
+
+
+# glibc mallopt parameters (malloc.h)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+
+
+def keep_freed_memory() -> bool:
+    """Let glibc keep freed large blocks for reuse instead of unmapping them; True if set.
+
+    A run on a large mesh allocates and frees arrays of tens of MB over and over; by
+    default glibc maps each from the kernel and unmaps it when freed, so every new
+    array is page-faulted again (at 618k vertices about 2.8 s of system time per CLI
+    run, docs/ours-speed.md).  This raises the mmap threshold to its 32 MB maximum and
+    the trim threshold to 1 GB: freed memory stays in the heap and is reused.  Peak
+    RSS rose by 33 MB (3 %) at 618k in that measurement.  A no-op
+    returning False where glibc's ``mallopt`` is not available.
+    """
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, 32 * 1024 * 1024)
+    ok &= mallopt(_M_TRIM_THRESHOLD, 1024 * 1024 * 1024)
+    ok &= mallopt(_M_TOP_PAD, 64 * 1024 * 1024)
+    return bool(ok)
 
 
 def product_threads() -> int:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from carpal_denoise.mesh.validate import MeshError
-from carpal_denoise.runtime import limit_blas_threads
+from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads
 
 __all__ = ["main"]
 
@@ -549,6 +549,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     _silence_vtk()
     limit_blas_threads()
+    keep_freed_memory()  # large arrays reused, not faulted in again (glibc)
     commands = _plugin_commands()
     parser = build_parser(commands)
     try:

@@ -71,3 +71,12 @@ def test_laplacian_pays_the_open3d_import_in_its_warm_up():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["False", "True"], out.stdout + out.stderr
+
+
+def test_keep_freed_memory_is_accepted_by_glibc():
+    import platform
+
+    from carpal_denoise.runtime import keep_freed_memory
+
+    ok = keep_freed_memory()
+    assert ok is (platform.system() == "Linux" and platform.libc_ver()[0] == "glibc")

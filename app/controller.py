@@ -46,10 +46,12 @@ __all__ = ["Controller", "Executor", "InlineExecutor", "ManualTimer", "Settings"
 DEBOUNCE_MS = 25
 #: Edits of one control closer together than this are one undo step (a slider drag).
 MERGE_S = 0.8
-#: Results and noisy cases kept for undo and redo (fewer for big meshes, see ``CACHE_BYTES``).
+#: Results and noisy cases kept for undo and redo, per bone; all bones' kept arrays
+#: together stay under ``CACHE_BYTES`` (the oldest go first, other bones' before the
+#: shown one's), so a long session's memory levels off well below the soak's 50 MB.
 CACHE_RESULTS = 64
 CACHE_CASES = 4
-CACHE_BYTES = 400_000_000
+CACHE_BYTES = 32_000_000
 
 
 class Executor(Protocol):
@@ -227,6 +229,17 @@ class _Bone:
     undo: list
     redo: list
     rows: list = field(default_factory=list)
+
+
+def _item_bytes(item) -> int:
+    """Bytes of one kept result (surface and per-element errors) or noisy case."""
+    if isinstance(item, SlotResult):
+        return item.result.U.nbytes + item.angle.nbytes + item.distance.nbytes
+    return item.noisy.nbytes  # a Case: its clean mesh and faces are the bone's own
+
+
+def _kept_bytes(d) -> int:
+    return sum(_item_bytes(v) for v in d.values())
 
 
 class Controller:
@@ -549,8 +562,10 @@ class Controller:
         st.set_case(case)
         if not st.scan:
             self._cases[st.noise] = case
+            self._cases.move_to_end(st.noise)
             while len(self._cases) > CACHE_CASES:
                 self._cases.popitem(last=False)
+            self._trim()
         self.case_ready.emit(case)
         self.run_all(cached=cached)
 
@@ -597,14 +612,30 @@ class Controller:
         c = self._results_cache
         c[self._cache_key(slot)] = res
         c.move_to_end(self._cache_key(slot))
+        while len(c) > CACHE_RESULTS:
+            c.popitem(last=False)
+        self._trim()
 
-        def size(r):
-            return r.result.U.nbytes + r.angle.nbytes + r.distance.nbytes
+    def cache_bytes(self) -> int:
+        """Bytes of the arrays kept for undo and redo, over every bone of the set."""
+        return sum(_kept_bytes(d) for d in self._caches())
 
-        total = sum(size(r) for r in c.values())
-        while len(c) > 1 and (len(c) > CACHE_RESULTS or total > CACHE_BYTES):
-            _, old = c.popitem(last=False)
-            total -= size(old)
+    def _caches(self) -> list[OrderedDict]:
+        """The kept results and cases: other bones' first, the shown bone's last."""
+        out = []
+        for kept in self._bones.values():
+            out += [kept.cases, kept.results]
+        return out + [self._cases, self._results_cache]
+
+    def _trim(self) -> None:
+        """Drop the oldest kept results and cases until all fit in :data:`CACHE_BYTES`
+        (the newest result of the shown bone stays)."""
+        caches = self._caches()
+        total = sum(_kept_bytes(d) for d in caches)
+        for d in caches:
+            while total > CACHE_BYTES and d and not (d is self._results_cache and len(d) == 1):
+                _, old = d.popitem(last=False)
+                total -= _item_bytes(old)
 
     def _slot_drawn(self, key: str, res) -> None:
         st = self.state

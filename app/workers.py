@@ -4,6 +4,12 @@ Each job is a plain generator or function (testable without Qt) wrapped in a sup
 worker.  :class:`JobRunner` keeps at most one live job per key; starting a key again
 cancels the stale job, whose late signals are then ignored (a token per start).
 Workers never touch VTK: results travel to the GUI thread as signal arguments.
+
+PySide6's ``QThreadPool.start`` hands a runnable to C++; one that does not delete
+itself (``autoDelete`` off, needed for a safe ``tryTake``) is then kept, with its
+arguments (meshes, noisy cases), for the life of the pool.  The runner deletes each
+worker itself once it is done (:func:`shiboken6.delete`), so memory stays flat over
+thousands of runs.
 """
 
 from __future__ import annotations
@@ -14,6 +20,7 @@ import time
 import traceback
 from collections.abc import Callable
 
+import shiboken6
 from PySide6.QtCore import QObject, QThread, QThreadPool, Signal
 from PySide6.QtCore import Slot as QtSlot
 from superqt.utils import GeneratorWorker, WorkerBase, create_worker
@@ -21,6 +28,10 @@ from superqt.utils import GeneratorWorker, WorkerBase, create_worker
 from carpal_denoise.mesh.validate import MeshError
 
 from .jobs import load_job, noise_job, report_job, slot_args, slot_job, tune_job
+
+#: A finished worker is deleted this long after its ``finished`` signal (its thread is then
+#: long out of ``run``), or at once when no pool thread is busy.
+RELEASE_AFTER_S = 2.0
 
 __all__ = ["JobRunner", "load_job", "noise_job", "report_job", "slot_args", "slot_job", "tune_job"]
 
@@ -90,6 +101,7 @@ class JobRunner(QObject):
         self.pool.setMaxThreadCount(threads or max(2, QThread.idealThreadCount()))
         self._live: dict[str, tuple[int, WorkerBase, _Relay]] = {}
         self._workers: set[WorkerBase] = set()  # strong references until each finishes
+        self._done: list[tuple[float, WorkerBase]] = []  # finished, to delete (see release)
         self._token = 0
 
     def start(self, key: str, func: Callable, *args, priority: int = 0) -> None:
@@ -122,9 +134,10 @@ class JobRunner(QObject):
             taken = False
             with contextlib.suppress(RuntimeError):  # the C++ side may be gone already
                 taken = self.pool.tryTake(worker)
-            if taken:  # never started: no signal will come
+            if taken:  # never started: no signal will come, and no thread runs it
                 self._workers.discard(worker)
                 relay.deleteLater()
+                _delete(worker)
             self._check_idle()
 
     def cancel_all(self, prefix: str = "") -> None:
@@ -140,7 +153,33 @@ class JobRunner(QObject):
 
     def wait(self, msecs: int = 10000) -> bool:
         """Block until the pool's threads are done; True if they are."""
-        return self.pool.waitForDone(msecs)
+        done = self.pool.waitForDone(msecs)
+        if done:
+            self.release()
+        return done
+
+    def release(self) -> int:
+        """Delete the finished workers whose threads have left ``run``; how many.
+
+        A worker's ``finished`` signal is emitted at the end of its ``run``, so one just
+        reported may still be returning on its thread: it is deleted when no pool
+        thread is busy, or :data:`RELEASE_AFTER_S` after it finished.
+        """
+        if not self._done:
+            return 0
+        idle = self.pool.activeThreadCount() == 0
+        now = time.perf_counter()
+        keep = [(t, w) for t, w in self._done if not idle and now - t < RELEASE_AFTER_S]
+        gone = [w for t, w in self._done if idle or now - t >= RELEASE_AFTER_S]
+        self._done = keep
+        for w in gone:
+            _delete(w)
+        return len(gone)
+
+    def _finished(self, worker: WorkerBase) -> None:
+        self._workers.discard(worker)
+        self._done.append((time.perf_counter(), worker))
+        self.release()
 
     # ------------------------------------------------------------ handlers
     def _current(self, key: str, token: int) -> bool:
@@ -190,6 +229,12 @@ class _Relay(QObject):
     @QtSlot()
     def on_finished(self) -> None:
         self.runner.worker_finished.emit(self.key, time.perf_counter())
-        self.runner._workers.discard(self.worker)
+        self.runner._finished(self.worker)
         self.worker = None
         self.deleteLater()
+
+
+def _delete(worker: WorkerBase) -> None:
+    """Free a worker the pool no longer runs (C++ part and, with it, its arguments)."""
+    with contextlib.suppress(RuntimeError):  # already gone
+        shiboken6.delete(worker)

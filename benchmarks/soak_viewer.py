@@ -176,6 +176,7 @@ def main(argv=None) -> int:
     check("first run")
     t_start = time.perf_counter()
     rss = [rss_mb()]
+    rss_phase = {"start": round(rss[0], 1)}
     half = args.changes // 2
     stats = {"human": [], "machine": []}
     done = 0
@@ -199,6 +200,7 @@ def main(argv=None) -> int:
         check(f"{phase} end")
         figures[f"{phase}_edits"] = n
         figures[f"{phase}_seconds"] = round(time.perf_counter() - t0, 1)
+        rss_phase[f"{phase} edits"] = round(rss_mb(), 1)
     if len(rss) == 1:
         rss.append(rss_mb())
     # file opens, bad files among them
@@ -217,6 +219,7 @@ def main(argv=None) -> int:
             check(f"open {i + 1}")
     settle()
     check("opens end")
+    rss_phase["opens"] = round(rss_mb(), 1)
     figures["opens"] = args.opens
     figures["bad_opens"] = bad_opens
     figures["error_dialogs"] = state["errors"] - errors0
@@ -241,6 +244,7 @@ def main(argv=None) -> int:
             turn(1)
         settle()
         check(f"redo storm {k + 1}")
+        rss_phase[f"storm {k + 1}"] = round(rss_mb(), 1)
     figures["undo_steps"] = undone
     figures["redo_steps"] = redone
     figures["storm_seconds"] = round(time.perf_counter() - t0, 1)
@@ -249,6 +253,8 @@ def main(argv=None) -> int:
     figures["rss_mb_after_warmup"] = round(rss[1], 1)
     figures["rss_mb_end"] = round(rss[-1], 1)
     figures["rss_growth_after_warmup_mb"] = round(rss[-1] - rss[1], 1)
+    figures["rss_mb_by_phase"] = rss_phase
+    figures["undo_cache_mb_end"] = round(win.controller.cache_bytes() / 1e6, 1)
     figures["settle_s_median"] = {k: round(float(np.median(v)), 2) for k, v in stats.items() if v}
     figures["total_seconds"] = round(time.perf_counter() - t_start, 1)
     figures["stale_or_wrong"] = len(failures)

@@ -1,8 +1,11 @@
 """The viewer's run flow without Qt: scheduling, debounce, supersede, cancel, tuning, sessions, undo.
 
 :class:`Controller` owns a :class:`~carpal_denoise.app.state.ViewerState` and decides
-what runs when; it reports through psygnal signals (its *events*) that the window,
-the views, the table and the panels subscribe to.  It starts jobs through an
+what runs when.  What is shown changes only through the state's edit methods, whose
+psygnal signals (``mesh_changed``, ``case_changed``, ``result_changed``,
+``slots_changed``) the views, the table and the panels subscribe to; the controller's
+own signals say what the state cannot (progress, failures, tuning, the undo stack, the
+set of bones).  It starts jobs through an
 :class:`Executor` and waits through :class:`Timer` objects, both given to it: the
 window passes its Qt thread pool (:class:`carpal_denoise.app.workers.JobRunner`) and
 ``QTimer`` s; tests and the soak benchmark pass :class:`InlineExecutor` and
@@ -231,6 +234,11 @@ class _Bone:
     rows: list = field(default_factory=list)
 
 
+def _once(a: tuple, _b: tuple) -> tuple:
+    """Reducer of a paused signal: the edits of one block are one event."""
+    return a
+
+
 def _item_bytes(item) -> int:
     """Bytes of one kept result (surface and per-element errors) or noisy case."""
     if isinstance(item, SlotResult):
@@ -259,20 +267,6 @@ class Controller:
     Signals
     -------
     loading(path)
-    mesh_loaded(mesh)
-        A mesh is in ``state`` (no case yet); the noise job follows.
-    report_ready(mesh)
-        A big mesh's report arrived (``state.mesh`` has it).
-    noise_started
-        The noisy case is being made again: every result is gone.
-    case_ready(case)
-        The noisy case is in ``state``; the enabled slots start.
-    slot_started(key)
-        The slot's run started (its old result is gone).
-    slot_drawn(key, result)
-        The run is done; its surface can be drawn (metrics follow).
-    slot_finished(key, result)
-        The slot's measured result is in ``state.results``.
     draw_measured(draw_row)
         One more noise draw of a slot was measured.
     estimate(key, vertices)
@@ -285,8 +279,6 @@ class Controller:
     cancelled(job_keys)
         :meth:`cancel` stopped these jobs.
     tune_started(key), tuned(key, result), tune_stopped(key, text)
-    slots_changed
-        Slots were enabled, disabled or added: the views are laid out again.
     settings_restored
         Undo, redo or a session changed noise, slots or colouring: the panels show them again.
     session_checked(matched, differences)
@@ -299,13 +291,6 @@ class Controller:
     """
 
     loading = Signal(object)
-    mesh_loaded = Signal(object)
-    report_ready = Signal(object)
-    noise_started = Signal()
-    case_ready = Signal(object)
-    slot_started = Signal(str)
-    slot_drawn = Signal(str, object)
-    slot_finished = Signal(str, object)
     draw_measured = Signal(object)
     estimate = Signal(str, object)
     progress = Signal(str, float)
@@ -315,7 +300,6 @@ class Controller:
     tune_started = Signal(str)
     tuned = Signal(str, object)
     tune_stopped = Signal(str, str)
-    slots_changed = Signal()
     settings_restored = Signal()
     session_checked = Signal(int, list)
     history_changed = Signal()
@@ -396,11 +380,12 @@ class Controller:
         self.debounce.stop()
         self._pending.clear()
         self._noise_pending = False
-        st.set_mesh(kept.mesh, scan=kept.scan)
         self.noise = kept.noise
-        for key, on, preset, ov in kept.slots:
-            slot = st.ensure_slot(key)
-            slot.enabled, slot.preset, slot.overrides = on, preset, json.loads(ov)
+        with st.slots_changed.paused(_once):
+            for key, on, preset, ov in kept.slots:
+                slot = st.ensure_slot(key)
+                slot.preset, slot.overrides = preset, json.loads(ov)
+                st.set_enabled(key, on)
         self._results_cache, self._cases = kept.results, kept.cases
         self._undo, self._redo = kept.undo, kept.redo
         self._settings = self.settings()
@@ -408,7 +393,7 @@ class Controller:
         self._drawn.clear()
         self.settings_restored.emit()
         self.history_changed.emit()
-        self.mesh_loaded.emit(kept.mesh)
+        st.set_mesh(kept.mesh, scan=kept.scan)
         self.start_noise(cached=True)
 
     def _save_bone(self) -> None:
@@ -473,9 +458,7 @@ class Controller:
             self._tune_done(key[5:], value)
         elif key == "report":
             mesh, report = value
-            if self.state.mesh is not None and self.state.mesh.F is mesh.F:
-                self.state.mesh = self.state.mesh.with_report(report)
-                self.report_ready.emit(self.state.mesh)
+            self.state.set_report(mesh.with_report(report))
 
     def job_failed(self, key: str, message: str) -> None:
         if self.closed:
@@ -517,14 +500,12 @@ class Controller:
 
     # ================================================================ the run flow
     def _mesh_loaded(self, mesh) -> None:
-        st = self.state
-        st.set_mesh(mesh, scan=self._load_as_scan)
         self._results_cache.clear()
         self._cases.clear()
         self._drawn.clear()
+        self.state.set_mesh(mesh, scan=self._load_as_scan)
         if mesh.report is None:  # a big mesh: shown first, its report follows
             self.executor.start("report", report_job, mesh, priority=-100)
-        self.mesh_loaded.emit(mesh)
         self.start_noise()
 
     def edit_noise(self, noise: NoiseSettings) -> None:
@@ -545,11 +526,9 @@ class Controller:
         ex.cancel_all("tune:")  # a search on the old input would be stale
         self._drawn.clear()
         if st.scan:  # the scan is the input: nothing to compute
-            self.noise_started.emit()
             self._case_ready(make_scan_case(st.mesh), cached=cached)
             return
         st.set_noise(self.noise)
-        self.noise_started.emit()
         case = self._cases.get(self.noise) if cached else None
         if case is not None:
             ex.cancel("noise")
@@ -566,7 +545,6 @@ class Controller:
             while len(self._cases) > CACHE_CASES:
                 self._cases.popitem(last=False)
             self._trim()
-        self.case_ready.emit(case)
         self.run_all(cached=cached)
 
     def run_all(self, *, cached: bool = False) -> None:
@@ -591,17 +569,16 @@ class Controller:
         else:
             self._tuning.discard(key)
         self._drawn.discard(key)
-        st.invalidate(key)
         hit = self._results_cache.get(self._cache_key(slot)) if cached else None
         if hit is not None:
             self.executor.cancel(f"slot:{key}")
             self._results_cache.move_to_end(self._cache_key(slot))
-            self.slot_started.emit(key)
+            st.invalidate(key)
             self._slot_done(key, hit)
             return
         self.executor.start(f"slot:{key}", slot_job, *slot_args(slot, st.case, st.draws),
                             priority=priority)
-        self.slot_started.emit(key)
+        st.invalidate(key)  # the views hear of the run once it is live
 
     def _cache_key(self, slot) -> tuple:
         st = self.state
@@ -641,21 +618,17 @@ class Controller:
         st = self.state
         if not st.slot(key).enabled or st.case is None:
             return
-        st.results[key] = res
         self._drawn.add(key)
-        self.slot_drawn.emit(key, res)
+        st.set_result(key, res)
 
     def _slot_done(self, key: str, res) -> None:
         st = self.state
         slot = st.slot(key)
         if not slot.enabled or st.case is None:
             return
-        if key not in self._drawn:
-            self._slot_drawn(key, res)
         self._drawn.discard(key)
-        st.results[key] = res
         self._keep(slot, res)
-        self.slot_finished.emit(key, res)
+        st.set_result(key, res)
         if st.finished():
             self._check_session()
             self.all_finished.emit()
@@ -693,12 +666,10 @@ class Controller:
     def set_enabled(self, key: str, on: bool) -> None:
         """Show or hide slot ``key`` (a hidden slot's run is cancelled)."""
         st = self.state
-        st.slot(key).enabled = on
-        self._record()
         if not on:
             self.executor.cancel(f"slot:{key}")
-            st.invalidate(key)
-        self.slots_changed.emit()
+        st.set_enabled(key, on)
+        self._record()
         if on and st.case is not None:
             self.start_slot(key, priority=50)
 
@@ -822,22 +793,19 @@ class Controller:
         self._noise_pending = False
         st.color_mode, st.cmap, st.clim, st.diff_pair = target.color
         old = current.slot_map()
-        changed, toggled = [], False
-        for key, on, preset, ov in target.slots:
-            slot = st.ensure_slot(key)
-            if old.get(key) == (on, preset, ov):
-                continue
-            toggled = toggled or old.get(key, (None,))[0] != on
-            slot.enabled = on
-            slot.preset = preset
-            slot.overrides = json.loads(ov)
-            changed.append(key)
-            if not on:
-                self.executor.cancel(f"slot:{key}")
-                st.invalidate(key)
+        changed = []
+        with st.slots_changed.paused(_once):  # the views are laid out again once
+            for key, on, preset, ov in target.slots:
+                slot = st.ensure_slot(key)
+                if old.get(key) == (on, preset, ov):
+                    continue
+                slot.preset = preset
+                slot.overrides = json.loads(ov)
+                changed.append(key)
+                if not on:
+                    self.executor.cancel(f"slot:{key}")
+                st.set_enabled(key, on)
         self.noise = target.noise
-        if toggled:
-            self.slots_changed.emit()
         self.settings_restored.emit()
         self.history_changed.emit()
         if st.mesh is None:
@@ -890,21 +858,22 @@ class Controller:
             notes.append(f"seeds {', '.join(map(str, seeds))} are not consecutive: "
                          f"seed {seeds[0]} only is shown")
         keys = []
-        for spec in s.methods:
-            key = "noisy" if spec.name == "none" else f"{spec.name}:{spec.preset}"
-            slot = self.state.ensure_slot(key)
-            slot.overrides = {}
-            for name, value in spec.params.items():
-                slot.set_value(name, value)
-            keys.append(key)
-        for slot in self.state.slots:
-            slot.enabled = slot.key in keys or slot.key == "noisy"
+        st = self.state
+        with st.slots_changed.paused(_once):
+            for spec in s.methods:
+                key = "noisy" if spec.name == "none" else f"{spec.name}:{spec.preset}"
+                slot = st.ensure_slot(key)
+                slot.overrides = {}
+                for name, value in spec.params.items():
+                    slot.set_value(name, value)
+                keys.append(key)
+            for slot in st.slots:
+                st.set_enabled(slot.key, slot.key in keys or slot.key == "noisy")
         scan = s.noise_level is None
         if not scan:
             draws = min(len(seeds), MAX_DRAWS) if consecutive else 1
             self.noise = NoiseSettings(s.noise_level, s.noise_model, s.seed, draws)
         self._record(merge=False)
-        self.slots_changed.emit()
         self.settings_restored.emit()
         self._session_check = list(s.results) or None
         self.open_mesh(ref.path, scan=scan)

@@ -163,6 +163,7 @@ class MainWindow(QMainWindow):
         self._exported = False
         self._first_frame_done = False
         self._fractions: dict[str, float] = {}
+        self._shown: dict[str, object] = {}  # slot key -> the Result its view shows
         self._auto_clim: tuple[float, float] | None = None
         self._clim_shown: tuple[float, float] | None = None
         self._t_start = time.perf_counter()
@@ -521,16 +522,16 @@ class MainWindow(QMainWindow):
 
     # ================================================================== runs
     def _connect_controller(self) -> None:
-        """Draw what the controller reports (its events, psygnal signals)."""
+        """Draw what the state's events say changed, and what the controller reports
+        besides (progress, failures, tuning, undo, bones); psygnal signals both."""
+        st = self.state
+        st.mesh_changed.connect(self._mesh_loaded)
+        st.report_changed.connect(lambda m: self.report_panel.show_report(m.model, m.report.lines()))
+        st.case_changed.connect(self._case_changed)
+        st.result_changed.connect(self._result_changed)
+        st.slots_changed.connect(self._slots_changed)
         c = self.controller
         c.loading.connect(self._on_loading)
-        c.mesh_loaded.connect(self._mesh_loaded)
-        c.report_ready.connect(lambda m: self.report_panel.show_report(m.model, m.report.lines()))
-        c.noise_started.connect(self._noise_started)
-        c.case_ready.connect(self._case_ready)
-        c.slot_started.connect(self._slot_started)
-        c.slot_drawn.connect(self._slot_drawn)
-        c.slot_finished.connect(self._slot_done)
         c.draw_measured.connect(lambda d: self.table_model.add_draw(d.key, d.row))
         c.progress.connect(self._progressed)
         c.estimate.connect(self._estimate_arrived)
@@ -540,7 +541,6 @@ class MainWindow(QMainWindow):
         c.tune_started.connect(self._tune_started)
         c.tuned.connect(self._tune_done)
         c.tune_stopped.connect(lambda k, text: self.method_panels[k].show_tuned(text))
-        c.slots_changed.connect(self._slots_changed)
         c.settings_restored.connect(self._settings_restored)
         c.session_checked.connect(self._session_checked)
         c.history_changed.connect(self._update_edit_menu)
@@ -593,6 +593,7 @@ class MainWindow(QMainWindow):
             self._estimate_timer.start(max(0, int(wait)))
 
     def _mesh_loaded(self, mesh) -> None:
+        self._shown.clear()
         scan = self.state.scan
         self._apply_scan_mode(scan)
         if mesh.path is not None:
@@ -640,12 +641,35 @@ class MainWindow(QMainWindow):
     def _noise_edited(self, noise: NoiseSettings) -> None:
         self.controller.edit_noise(noise)
 
-    def _noise_started(self) -> None:
+    def _case_changed(self, case) -> None:
+        """A new noisy input (``None`` while it is made): every view starts from it."""
         st = self.state
         self._exported = False
+        self._shown.clear()
         self.table_model.clear_result()
-        for k in st.view_keys()[1:]:
-            self.grid.update_view(k, title=st.view_title(k))
+        if case is None:
+            for k in st.view_keys()[1:]:
+                self.grid.update_view(k, title=st.view_title(k))
+            return
+        self.table_model.set_expected(len(st.draws))
+        for s in st.enabled_slots():
+            self.grid.update_view(s.key, U=case.noisy, title=st.view_title(s.key))
+        self._refresh_probe()
+        self._schedule_render()
+
+    def _result_changed(self, key: str, res) -> None:
+        """A slot reruns (``res`` None), has a surface to draw, or has its metrics too."""
+        if not self.state.slot(key).enabled:
+            return
+        if res is None:
+            self._shown.pop(key, None)
+            self._slot_started(key)
+            return
+        if self._shown.get(key) is not res.result:
+            self._shown[key] = res.result
+            self._slot_drawn(key, res)
+        if res.measured:
+            self._slot_done(key, res)
 
     def _apply_scan_mode(self, scan: bool) -> None:
         """Switch the controls between a clean mesh with noise and a real scan."""
@@ -662,13 +686,6 @@ class MainWindow(QMainWindow):
             panel.tune_button.setToolTip(
                 "tuning needs a clean mesh to measure Ef against; a real scan has none"
                 if scan else panel.tune_button.toolTip())
-
-    def _case_ready(self, case) -> None:
-        self.table_model.set_expected(len(self.state.draws))
-        for s in self.state.enabled_slots():
-            self.grid.update_view(s.key, U=case.noisy)
-        self._refresh_probe()
-        self._schedule_render()
 
     def run_all(self) -> None:
         """(Re)start every enabled slot on the current case."""
@@ -726,6 +743,7 @@ class MainWindow(QMainWindow):
     def _slot_edited(self, key: str) -> None:
         self.table_model.set_label(key, self.state.slot(key).method, self.state.slot(key).preset)
         self.controller.edit_slot(key)
+        self._update_progress()
 
     def _slot_toggled(self, key: str, on: bool) -> None:
         self.controller.set_enabled(key, on)

@@ -1,21 +1,26 @@
 """The viewer's model: loaded mesh, noise, method slots, results. No Qt, no VTK.
 
-Everything the window shows is derived from a :class:`ViewerState`; the Qt side only
-edits it and draws it.  Numbers come from :mod:`carpal_denoise.evaluation.pipeline`, the path the CLI
+Everything the window shows is derived from a :class:`ViewerState`.  The state is
+evented: its edit methods emit psygnal signals (``mesh_changed``, ``case_changed``,
+``result_changed``, ...) that the views, the table and the panels subscribe to; the
+controller edits the state and never tells the window what to redraw.  Numbers come from :mod:`carpal_denoise.evaluation.pipeline`, the path the CLI
 uses, so the viewer's table equals ``carpal-denoise run`` for the same mesh, noise
 model, level and seed.
 """
 
 from __future__ import annotations
 
+import hashlib
 import math
 import threading
+import weakref
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from psygnal import Signal
 
 from carpal_denoise.evaluation.metrics import face_angle_error, vertex_distance
 from carpal_denoise.evaluation.noise import NOISE_MODELS, add_noise
@@ -46,6 +51,7 @@ __all__ = [
     "measure",
     "parse_method_spec",
     "preview",
+    "shared_topology",
     "summary_rows",
 ]
 
@@ -109,6 +115,27 @@ class MeshData:
         return replace(self, report=report)
 
 
+_TOPOLOGIES: weakref.WeakValueDictionary = weakref.WeakValueDictionary()
+_TOPOLOGIES_LOCK = threading.Lock()
+
+
+def shared_topology(F: np.ndarray, n_vertices: int) -> Topology:
+    """The :class:`Topology` of faces ``F`` on ``n_vertices``, one per connectivity.
+
+    Opening a mesh again (or another with the same faces) gets the topology it had,
+    so the methods' per-topology caches (graphs, solvers, neighbourhoods; all of them
+    connectivity only) are found again instead of being built and kept once more.
+    Topologies nobody uses any more are forgotten (weak references).
+    """
+    F = np.ascontiguousarray(F, dtype=np.int64)
+    key = (int(n_vertices), F.shape, hashlib.sha1(F.data).hexdigest())
+    with _TOPOLOGIES_LOCK:
+        topo = _TOPOLOGIES.get(key)
+        if topo is None:
+            topo = _TOPOLOGIES[key] = Topology(F.copy(), n_vertices)
+    return topo
+
+
 def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> MeshData:
     """Read a mesh file (or take arrays) and prepare it for the viewer.
 
@@ -137,7 +164,7 @@ def load_mesh_data(path=None, *, V=None, F=None, model: str | None = None) -> Me
         path = Path(path) if path is not None else default_mesh_path()
         V, F = read_mesh(path)
     V, F = as_mesh(V, F)
-    topo = Topology(F, len(V))
+    topo = shared_topology(F, len(V))
     # The report takes seconds on a million faces: a big mesh is shown first.
     report = mesh_report(V, F) if len(F) <= REPORT_LATER_FACES else None
     # Fill the topology's caches here (off the GUI thread) rather than in the first run.
@@ -504,14 +531,35 @@ def grid_shape(n: int, aspect: float = 16 / 9) -> tuple[int, int]:
 
 
 class ViewerState:
-    """Everything the viewer shows, editable without Qt.
+    """Everything the viewer shows, editable without Qt, announcing each edit.
 
     Parameters
     ----------
     slots : list of Slot, optional
         The method slots; :func:`default_slots` when not given.
     noise : NoiseSettings, optional
+
+    Signals
+    -------
+    mesh_changed(mesh)
+        Another mesh is shown (:meth:`set_mesh`): no case and no result yet.
+    report_changed(mesh)
+        The shown mesh's report arrived (:meth:`set_report`).
+    case_changed(case)
+        The noisy input changed: ``None`` while a new one is made (:meth:`set_noise`),
+        then the case (:meth:`set_case`).  Either way every result is gone.
+    result_changed(key, result)
+        Slot ``key`` has a new result (:meth:`set_result`; a preview, ``measured``
+        false, before its metrics) or none (``None``, :meth:`invalidate`: it reruns).
+    slots_changed
+        Slots were enabled, disabled or added (:meth:`set_enabled`, :meth:`ensure_slot`).
     """
+
+    mesh_changed = Signal(object)
+    report_changed = Signal(object)
+    case_changed = Signal(object)
+    result_changed = Signal(str, object)
+    slots_changed = Signal()
 
     def __init__(self, slots: list[Slot] | None = None, noise: NoiseSettings | None = None):
         self.mesh: MeshData | None = None
@@ -542,6 +590,7 @@ class ViewerState:
             slot = Slot(key, name, preset or "default")
             slot.values()  # validate
             self.slots.append(slot)
+            self.slots_changed.emit()
             return slot
 
     def enabled_slots(self) -> list[Slot]:
@@ -681,19 +730,45 @@ class ViewerState:
         self.case = None
         self.draws = None
         self.results.clear()
+        self.mesh_changed.emit(mesh)
+
+    def set_report(self, mesh: MeshData) -> None:
+        """``mesh`` (the shown one) with its report, computed after it was shown."""
+        if self.mesh is not None and self.mesh.F is mesh.F and mesh.report is not None:
+            self.mesh = self.mesh.with_report(mesh.report)
+            self.report_changed.emit(self.mesh)
 
     def set_noise(self, noise: NoiseSettings) -> None:
+        """Make inputs with ``noise`` from now on: the case and every result are gone."""
         self.noise = noise
         self.case = None
         self.draws = None
         self.results.clear()
+        self.case_changed.emit(None)
 
     def set_case(self, case: Case) -> None:
         """Run on ``case`` and its further noise draws (``noise.draws``; one for a scan)."""
         self.case = case
         self.draws = NoiseDraws(case, 1 if self.scan else self.noise.draws)
         self.results.clear()
+        self.case_changed.emit(case)
+
+    def set_result(self, key: str, result: SlotResult) -> None:
+        """The new result of slot ``key`` (a preview first, then the measured one)."""
+        self.results[key] = result
+        self.result_changed.emit(key, result)
 
     def invalidate(self, key: str) -> None:
-        """Forget the result of one slot (its parameters changed)."""
+        """Forget the result of one slot (its parameters changed, or it was hidden)."""
         self.results.pop(key, None)
+        self.result_changed.emit(key, None)
+
+    def set_enabled(self, key: str, on: bool) -> None:
+        """Show or hide slot ``key``; a hidden slot's result is dropped."""
+        slot = self.slot(key)
+        if slot.enabled == bool(on):
+            return
+        slot.enabled = bool(on)
+        if not on:
+            self.results.pop(key, None)
+        self.slots_changed.emit()

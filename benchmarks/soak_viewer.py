@@ -12,7 +12,7 @@ One real window (Xvfb or a display) takes, in this order:
 After every burst the session settles (all methods finished) and is checked: each view's
 title is the one its slot's result gives, and each result was computed with the slot's
 parameters and the noise shown (no stale result).  The resident memory is read after a
-warm-up and at the end.  Run: ``xvfb-run -a python benchmarks/soak_viewer.py``.
+warm-up (each file of the opens once, then 200 edits) and at the end.  Run: ``xvfb-run -a python benchmarks/soak_viewer.py``.
 """
 
 from __future__ import annotations
@@ -174,9 +174,16 @@ def main(argv=None) -> int:
 
     print(f"first run settled in {settle(120):.1f} s", flush=True)
     check("first run")
+    rss_first = rss_mb()
+    # Warm-up: each file of the opens once (a mesh's first run builds its methods'
+    # per-topology caches, kept for the next open of that mesh), back to the first.
+    for path in good + [first]:
+        win.open_mesh(path)
+        settle()
+    check("warm-up")
     t_start = time.perf_counter()
     rss = [rss_mb()]
-    rss_phase = {"start": round(rss[0], 1)}
+    rss_phase = {"first run": round(rss_first, 1), "start": round(rss[0], 1)}
     half = args.changes // 2
     stats = {"human": [], "machine": []}
     done = 0

@@ -7,6 +7,7 @@ import sys
 
 import numpy as np
 import pytest
+from conftest import icosphere
 
 from carpal_denoise.app.controller import MERGE_S, Controller, InlineExecutor, ManualTimer
 from carpal_denoise.app.state import NoiseSettings, ViewerState, load_mesh_data
@@ -30,9 +31,10 @@ def ctl():
     c = Controller(state, ex, make_timer=ManualTimer, clock=clock)
     c.clock_ = clock
     events = []
-    for name in ("slot_started", "slot_finished", "all_finished", "noise_started", "case_ready",
-                 "failed", "history_changed", "settings_restored"):
+    for name in ("all_finished", "failed", "history_changed", "settings_restored"):
         getattr(c, name).connect(lambda *a, n=name: events.append((n, a[:1])))
+    for name in ("mesh_changed", "case_changed", "result_changed", "slots_changed"):
+        getattr(state, name).connect(lambda *a, n=name: events.append((n, a[:2])))
     c.events = events
     from carpal_denoise.mesh.io import default_mesh_path
 
@@ -42,12 +44,65 @@ def ctl():
     return c
 
 
-def test_importing_the_controller_loads_no_qt():
-    code = ("import sys, carpal_denoise.app.controller; "
+def test_importing_the_controller_and_the_state_loads_no_qt():
+    code = ("import sys, carpal_denoise.app.state, carpal_denoise.app.controller; "
             "bad = [m for m in ('PySide6', 'superqt', 'pyvistaqt', 'vtkmodules', 'pyvista') "
             "if m in sys.modules]; print(bad); sys.exit(1 if bad else 0)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stdout + out.stderr
+
+
+def test_the_state_announces_each_edit():
+    from carpal_denoise.app.state import make_case, preview
+    from carpal_denoise.registry import get_method
+
+    st = ViewerState(noise=NoiseSettings(0.5, "normal", 1))
+    seen = []
+    for name in ("mesh_changed", "report_changed", "case_changed", "result_changed", "slots_changed"):
+        getattr(st, name).connect(lambda *a, n=name: seen.append((n, a)))
+    V, F = icosphere(2)
+    mesh = load_mesh_data(V=V, F=F, model="sphere")
+    st.set_mesh(mesh)
+    assert seen == [("mesh_changed", (mesh,))]
+    st.set_noise(NoiseSettings(0.7, "normal", 1))
+    assert seen[-1] == ("case_changed", (None,)) and st.case is None
+    case = make_case(mesh, st.noise)
+    st.set_case(case)
+    assert seen[-1] == ("case_changed", (case,)) and len(st.draws) == 1
+    res = preview("taubin:default", case, get_method("taubin").run(case.noisy, case.F))
+    st.set_result("taubin:default", res)
+    assert seen[-1] == ("result_changed", ("taubin:default", res)) and not res.measured
+    st.invalidate("taubin:default")
+    assert seen[-1] == ("result_changed", ("taubin:default", None)) and not st.results
+    n = len(seen)
+    st.set_enabled("taubin:default", st.slot("taubin:default").enabled)  # no change, no event
+    assert len(seen) == n
+    st.set_enabled("taubin:default", False)
+    assert seen[-1] == ("slots_changed", ()) and "taubin:default" not in st.view_keys()
+    st.ensure_slot("taubin:default")  # there already
+    assert len(seen) == n + 1
+    st.set_report(mesh)  # a report of another mesh is ignored; this one has its report
+    assert seen[-1][0] == "report_changed" and st.mesh.report is not None
+
+
+def test_a_run_is_seen_through_the_state_events(ctl):
+    st, ex = ctl.state, ctl.executor
+    slot = st.slot("taubin:default")
+    first = st.results[slot.key]
+    ctl.events.clear()
+    slot.set_value("number_of_iterations", 3)
+    ctl.edit_slot(slot.key)
+    ex.run()
+    mine = [a for n, a in ctl.events if n == "result_changed" and a[0] == slot.key]
+    assert mine[0] == (slot.key, None)  # it reruns: its view says so
+    assert [a[1].measured for a in mine[1:]] == [False, True]  # drawn first, then measured
+    assert mine[1][1].result is mine[2][1].result
+    assert ("all_finished", ()) in ctl.events
+    ctl.events.clear()
+    ctl.undo()  # the kept result: no run, one measured result at once
+    mine = [a for n, a in ctl.events if n == "result_changed" and a[0] == slot.key]
+    assert mine == [(slot.key, None), (slot.key, first)]
+    assert not ex.live_keys()
 
 
 def test_runs_every_enabled_slot_and_equals_the_pipeline(ctl):

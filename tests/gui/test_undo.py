@@ -36,8 +36,6 @@ def test_edit_menu_undo_redo_reuses_results(qtbot, tmp_path, sphere_path):
     win.grab().save(str(tmp_path / "edit_menu.png"))
     win.edit_menu.grab().save(str(tmp_path / "edit_menu_only.png"))
     win.edit_menu.hide()
-    starts = []
-    win.controller.slot_started.connect(starts.append)
     finished = []
     win.slot_finished.connect(finished.append)
     assert win.undo_action.shortcut() == QKeySequence("Ctrl+Z")

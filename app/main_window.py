@@ -134,6 +134,8 @@ class MainWindow(QMainWindow):
         A Tune search finished and its values are applied (``result`` a TuneResult).
     figures_written(paths)
         The Figures menu wrote its files (a dict, figure name to path).
+    bones_exported(paths)
+        *Export a grid of every bone* wrote one PNG per bone.
     session_checked(matched, differences)
         After a loaded session ran: stored rows matched and the differing values.
     """
@@ -149,6 +151,7 @@ class MainWindow(QMainWindow):
     all_finished = Signal()
     error_shown = Signal(str)
     probe_changed = Signal(object)  # face id of the point probe, or None (cleared)
+    bones_exported = Signal(list)  # the grid PNGs of every bone, in bone order
 
     def __init__(self, options: ViewerOptions | None = None, *, settings: QSettings | None = None,
                  start: bool = True):
@@ -161,6 +164,7 @@ class MainWindow(QMainWindow):
         self._error_box: QMessageBox | None = None
         self._closing = False
         self._exported = False
+        self._bone_export: dict | None = None  # the grids of every bone being written
         self._first_frame_done = False
         self._fractions: dict[str, float] = {}
         self._shown: dict[str, object] = {}  # slot key -> the Result its view shows
@@ -375,6 +379,10 @@ class MainWindow(QMainWindow):
         m.addSeparator()
         self._action(m, "Export &screenshot of the grid…", self.export_grid_dialog, "Ctrl+E")
         self._action(m, "Export screenshot of one &view…", self.export_view_dialog, "Ctrl+Shift+E")
+        self.export_bones_action = self._action(
+            m, "Export a grid of every &bone…", self.export_bones_dialog,
+            tip="one grid PNG per bone of the set, <model>.png in a folder; bones not run yet "
+                "are run first")
         self._action(m, "Export metrics &CSV…", self.export_csv_dialog, "Ctrl+Shift+S")
         self._action(m, "Export &denoised meshes…", self.export_meshes_dialog, "Ctrl+Shift+M")
         sm = m.addMenu("Screenshot scale")
@@ -571,6 +579,8 @@ class MainWindow(QMainWindow):
             message = f"{self.state.slot(k).title()} failed: {message}"
         elif key == "load":
             self.grid.set_placeholder_text("no mesh loaded: File ▸ Open… (Ctrl+O) or drop a file here")
+        if self._bone_export is not None and not key.startswith(("tune:", "report")):
+            self._stop_bone_export(f"export of every bone stopped: {message.splitlines()[0]}")
         self.status_label.setText(message.splitlines()[0])
         self._update_progress()
         self.show_error(message)
@@ -739,6 +749,8 @@ class MainWindow(QMainWindow):
         self.status_label.setText("all methods finished")
         self.all_finished.emit()
         self._script_exports()
+        if self._bone_export is not None:
+            QTimer.singleShot(0, self._export_next_bone)
 
     def _slot_edited(self, key: str) -> None:
         self.table_model.set_label(key, self.state.slot(key).method, self.state.slot(key).preset)
@@ -835,6 +847,7 @@ class MainWindow(QMainWindow):
 
     def cancel(self) -> None:
         """Stop every running job; unfinished views keep the noisy mesh."""
+        self._stop_bone_export("export of every bone cancelled")
         self.controller.cancel()
         self.stop_figures()
 
@@ -1119,6 +1132,89 @@ class MainWindow(QMainWindow):
         self.grid.render()
         img = self.grid.screenshot(key, scale=scale, transparent=transparent)
         return export.write_png(path, img, protect=self._protect())
+
+    def export_bones(self, folder, *, scale: int | None = None,
+                     transparent: bool | None = None) -> None:
+        """Write the grid of every bone of the set as ``<folder>/<model>.png``.
+
+        Bones are shown one after the other; a bone not run yet (or with runs pending)
+        is run first, and its grid is written once every method has finished.  The
+        files are written atomically; :attr:`bones_exported` lists them at the end and
+        the bone shown before comes back.  Without a set, the grid of the mesh shown.
+
+        Raises
+        ------
+        MeshError
+            ``folder`` is not a folder, or nothing is shown.
+        """
+        folder = Path(folder)
+        if not folder.is_dir():
+            raise MeshError(f"{folder}: not a folder")
+        c = self.controller
+        if self.state.mesh is None:
+            raise MeshError("nothing to export yet: no mesh is shown")
+        n = len(c.bones) if c.bones else 1
+        names, seen = [], set()
+        models = [Path(b).stem for b in c.bones] if c.bones else [self.state.mesh.model]
+        for m in models:  # two bones of one name get a number
+            name, k = m, 2
+            while name in seen:
+                name, k = f"{m}_{k}", k + 1
+            seen.add(name)
+            names.append(folder / f"{name}.png")
+        self._bone_export = {"paths": names, "next": 0, "n": n, "back": c.bone, "written": [],
+                             "scale": self.screenshot_scale() if scale is None else int(scale),
+                             "transparent": self.transparent_action.isChecked()
+                             if transparent is None else bool(transparent)}
+        self._export_next_bone()
+
+    def _export_next_bone(self) -> None:
+        job = self._bone_export
+        if job is None or self._closing:
+            return
+        c, st = self.controller, self.state
+        i = job["next"]
+        if i >= job["n"]:
+            self._bone_export = None
+            if c.bones and job["back"] >= 0 and c.bone != job["back"]:
+                c.switch_bone(job["back"])
+            self.status_label.setText(f"wrote {len(job['written'])} grids into "
+                                      f"{job['paths'][0].parent}")
+            self.bones_exported.emit(list(job["written"]))
+            return
+        if c.bones and c.bone != i:
+            self.status_label.setText(f"export of every bone: running bone {i + 1}/{job['n']} "
+                                      f"({Path(c.bones[i]).stem})…")
+            c.switch_bone(i)  # its all_finished brings us back here
+            return
+        if st.case is None or not st.finished():
+            self.status_label.setText(f"export of every bone: waiting for bone {i + 1}/{job['n']}…")
+            return
+        try:
+            path = self.export_screenshot(job["paths"][i], scale=job["scale"],
+                                          transparent=job["transparent"])
+        except (MeshError, OSError) as exc:
+            self._stop_bone_export(f"export of every bone stopped: {exc}")
+            self.show_error(str(exc))
+            return
+        job["written"].append(path)
+        job["next"] = i + 1
+        self.status_label.setText(f"export of every bone: wrote {path.name} ({i + 1}/{job['n']})")
+        QTimer.singleShot(0, self._export_next_bone)
+
+    def _stop_bone_export(self, text: str) -> None:
+        if self._bone_export is not None:
+            self._bone_export = None
+            self.status_label.setText(text)
+
+    def export_bones_dialog(self) -> None:
+        folder = QFileDialog.getExistingDirectory(self, "Write one grid PNG per bone into")
+        if folder:
+            self._save_export_settings()
+            try:
+                self.export_bones(folder)
+            except (MeshError, OSError) as exc:
+                self.show_error(str(exc))
 
     def export_csv(self, path) -> Path:
         """Write the finished rows with the CLI's columns, one per noise draw.

@@ -117,3 +117,40 @@ def test_script_mode_writes_every_bone(tmp_path, bones):
          str(out / "grid.png"), "--exit-after-export"],
         cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and bad.stderr.startswith("error:") and "{model}" in bad.stderr
+
+
+def test_file_menu_exports_a_grid_of_every_bone(qtbot, tmp_path, bones):
+    """File ▸ Export a grid of every bone: one PNG per bone, the bone not run yet is run first."""
+    from PIL import Image
+
+    from carpal_denoise.app.views import BACKGROUND
+
+    _, paths = bones
+    settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
+    win = MainWindow(ViewerOptions(meshes=paths, noise=NoiseSettings(0.5, "normal", 3),
+                                   methods="laplacian", size=(900, 600)), settings=settings)
+    qtbot.addWidget(win)
+    with qtbot.waitSignal(win.all_finished, timeout=90000):
+        win.show()
+    c = win.controller
+    assert c.bone == 0 and 1 not in c._bones  # lunate has never been loaded
+    assert win.export_bones_action.text().startswith("Export a grid of every")
+    out = tmp_path / "grids"
+    out.mkdir()
+    with qtbot.waitSignal(win.bones_exported, timeout=120000) as done:
+        win.export_bones(out, scale=1, transparent=False)
+    written = done.args[0]
+    assert [p.name for p in written] == ["capitate.png", "lunate.png"]
+    assert sorted(p.name for p in out.iterdir()) == ["capitate.png", "lunate.png"]  # no temp files left
+    assert c.bone == 0 and win.state.mesh.model == "capitate"  # the bone shown before is back
+    assert win.status_label.text().startswith("wrote 2 grids")
+    bg = np.array([int(BACKGROUND[i:i + 2], 16) for i in (1, 3, 5)])
+    imgs = [np.asarray(Image.open(p).convert("RGB")).astype(int) for p in written]
+    for img in imgs:
+        surface = np.abs(img - bg).sum(axis=2) > 40
+        assert surface.mean() > 0.05  # bones drawn, not an empty grid
+    assert imgs[0].shape == imgs[1].shape and np.abs(imgs[0] - imgs[1]).mean() > 0.5  # two bones
+    import shutil
+
+    for p in written:
+        shutil.copy(p, f"/tmp/export_bone_{p.name}")

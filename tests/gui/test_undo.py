@@ -57,3 +57,46 @@ def test_edit_menu_undo_redo_reuses_results(qtbot, tmp_path, sphere_path):
     import shutil
     for name in ("edit_menu.png", "edit_menu_only.png"):
         shutil.copy(tmp_path / name, f"/tmp/{name}")
+
+
+def test_ctrl_z_and_ctrl_shift_z_as_key_presses(qtbot, tmp_path, sphere_path):
+    """Real key events (not the actions): the shortcuts fire wherever the focus is.
+
+    A window-context shortcut only fires in the active window; Xvfb has no window
+    manager, but ``activateWindow`` still makes ours active once the server maps it.
+    """
+    from PySide6.QtCore import Qt
+    from PySide6.QtTest import QTest
+    from PySide6.QtWidgets import QApplication
+
+    settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
+    win = MainWindow(ViewerOptions(mesh=sphere_path, noise=NoiseSettings(0.5, "normal", 3),
+                                   methods="taubin", size=(1000, 640)), settings=settings)
+    qtbot.addWidget(win)
+    with qtbot.waitSignal(win.all_finished, timeout=90000):
+        win.show()
+    qtbot.waitExposed(win)
+    win.activateWindow()
+    qtbot.waitUntil(win.isActiveWindow, timeout=5000)
+    st = win.state
+    first = st.results["taubin:default"]
+    editor = win.method_panels["taubin:default"].editors["number_of_iterations"]
+    with qtbot.waitSignal(win.all_finished, timeout=60000):
+        editor.set_value(4)
+        editor.changed.emit(4)
+    second = st.results["taubin:default"]
+    fired = []
+    win.undo_action.triggered.connect(lambda: fired.append("undo"))
+    win.redo_action.triggered.connect(lambda: fired.append("redo"))
+    # focus in the controls, then on the 3D views (the VTK widget must not eat the keys)
+    for target in (editor, win.grid.plotter):
+        target.setFocus()
+        qtbot.waitUntil(lambda t=target: QApplication.focusWidget() is t, timeout=3000)
+        QTest.keyClick(QApplication.focusWidget(), Qt.Key.Key_Z, Qt.KeyboardModifier.ControlModifier)
+        assert fired[-1] == "undo" and st.slot("taubin:default").overrides == {}
+        assert st.results["taubin:default"] is first and editor.value() == 25
+        QTest.keyClick(QApplication.focusWidget(), Qt.Key.Key_Z,
+                       Qt.KeyboardModifier.ControlModifier | Qt.KeyboardModifier.ShiftModifier)
+        assert fired[-1] == "redo" and st.slot("taubin:default").overrides == {"number_of_iterations": 4}
+        assert st.results["taubin:default"] is second and editor.value() == 4
+    assert fired == ["undo", "redo"] * 2

@@ -521,7 +521,11 @@ class ComparisonGrid(QWidget):
             last full frame: camera, colour range and the other views.
         """
         p = self.plotter
-        if p is None or getattr(p, "_closed", True):
+        # pyvista's render_window is None once the plotter is closed.  It is rendered
+        # here directly: QtInteractor.render() may defer to the event loop (macOS),
+        # which a partial frame (the SetDraw flags below) cannot wait for.
+        win = p.render_window if p is not None else None
+        if win is None:
             return
         self.last_drawn = list(self.keys) if keys is None or not PARTIAL_RENDER else list(keys)
         if keys is not None and PARTIAL_RENDER:
@@ -529,12 +533,12 @@ class ComparisonGrid(QWidget):
             for i, r in enumerate(p.renderers):
                 r.SetDraw(i in draw)
             try:
-                p._render()
+                win.Render()
             finally:
                 for r in p.renderers:
                     r.SetDraw(True)  # interaction and expose events draw everything
         else:
-            p._render()
+            win.Render()
         self.rendered.emit()
 
     # ---------------------------------------------------------------- camera

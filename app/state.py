@@ -3,9 +3,9 @@
 Everything the window shows is derived from a :class:`ViewerState`.  The state is
 evented: its edit methods emit psygnal signals (``mesh_changed``, ``case_changed``,
 ``result_changed``, ...) that the views, the table and the panels subscribe to; the
-controller edits the state and never tells the window what to redraw.  Numbers come from :mod:`carpal_denoise.evaluation.pipeline`, the path the CLI
-uses, so the viewer's table equals ``carpal-denoise run`` for the same mesh, noise
-model, level and seed.
+controller edits the state and never tells the window what to redraw.  Numbers come
+from :mod:`carpal_denoise.evaluation.pipeline`, the path the CLI uses, so the viewer's
+table equals ``carpal-denoise run`` for the same mesh, noise model, level and seed.
 """
 
 from __future__ import annotations

@@ -12,7 +12,8 @@ One real window (Xvfb or a display) takes, in this order:
 After every burst the session settles (all methods finished) and is checked: each view's
 title is the one its slot's result gives, and each result was computed with the slot's
 parameters and the noise shown (no stale result).  The resident memory is read after a
-warm-up (each file of the opens once, then 200 edits) and at the end.  Run: ``xvfb-run -a python benchmarks/soak_viewer.py``.
+warm-up (each file of the opens once, then 200 edits) and at the end.
+Run: ``xvfb-run -a python benchmarks/soak_viewer.py``.
 """
 
 from __future__ import annotations

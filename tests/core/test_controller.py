@@ -237,3 +237,23 @@ def test_load_mesh_data_smoke():
     from carpal_denoise.mesh.io import default_mesh_path
 
     assert len(load_mesh_data(default_mesh_path()).F) > 0
+
+
+def test_a_mesh_with_the_same_faces_gets_the_same_topology():
+    import gc
+    import weakref
+
+    from carpal_denoise.app.state import shared_topology
+
+    V, F = icosphere(2)
+    a = load_mesh_data(V=V, F=F.copy(), model="a")
+    b = load_mesh_data(V=V * 1.5, F=F.copy(), model="b")  # other vertices, same connectivity
+    assert a.topology is b.topology and a.F is not b.F
+    V2, F2 = icosphere(1)
+    c = load_mesh_data(V=V2, F=F2, model="c")
+    assert c.topology is not a.topology and c.topology.n_faces == len(F2)
+    ref = weakref.ref(c.topology)
+    del c
+    gc.collect()
+    assert ref() is None  # nobody uses it: forgotten
+    assert shared_topology(F, len(V)) is a.topology

@@ -12,7 +12,8 @@ One real window (Xvfb or a display) takes, in this order:
 After every burst the session settles (all methods finished) and is checked: each view's
 title is the one its slot's result gives, and each result was computed with the slot's
 parameters and the noise shown (no stale result).  The resident memory is read after a
-warm-up and at the end.  Run: ``xvfb-run -a python benchmarks/soak_viewer.py``.
+warm-up (each file of the opens once, then 200 edits) and at the end.
+Run: ``xvfb-run -a python benchmarks/soak_viewer.py``.
 """
 
 from __future__ import annotations
@@ -174,8 +175,16 @@ def main(argv=None) -> int:
 
     print(f"first run settled in {settle(120):.1f} s", flush=True)
     check("first run")
+    rss_first = rss_mb()
+    # Warm-up: each file of the opens once (a mesh's first run builds its methods'
+    # per-topology caches, kept for the next open of that mesh), back to the first.
+    for path in good + [first]:
+        win.open_mesh(path)
+        settle()
+    check("warm-up")
     t_start = time.perf_counter()
     rss = [rss_mb()]
+    rss_phase = {"first run": round(rss_first, 1), "start": round(rss[0], 1)}
     half = args.changes // 2
     stats = {"human": [], "machine": []}
     done = 0
@@ -199,6 +208,7 @@ def main(argv=None) -> int:
         check(f"{phase} end")
         figures[f"{phase}_edits"] = n
         figures[f"{phase}_seconds"] = round(time.perf_counter() - t0, 1)
+        rss_phase[f"{phase} edits"] = round(rss_mb(), 1)
     if len(rss) == 1:
         rss.append(rss_mb())
     # file opens, bad files among them
@@ -217,6 +227,7 @@ def main(argv=None) -> int:
             check(f"open {i + 1}")
     settle()
     check("opens end")
+    rss_phase["opens"] = round(rss_mb(), 1)
     figures["opens"] = args.opens
     figures["bad_opens"] = bad_opens
     figures["error_dialogs"] = state["errors"] - errors0
@@ -241,6 +252,7 @@ def main(argv=None) -> int:
             turn(1)
         settle()
         check(f"redo storm {k + 1}")
+        rss_phase[f"storm {k + 1}"] = round(rss_mb(), 1)
     figures["undo_steps"] = undone
     figures["redo_steps"] = redone
     figures["storm_seconds"] = round(time.perf_counter() - t0, 1)
@@ -249,6 +261,8 @@ def main(argv=None) -> int:
     figures["rss_mb_after_warmup"] = round(rss[1], 1)
     figures["rss_mb_end"] = round(rss[-1], 1)
     figures["rss_growth_after_warmup_mb"] = round(rss[-1] - rss[1], 1)
+    figures["rss_mb_by_phase"] = rss_phase
+    figures["undo_cache_mb_end"] = round(win.controller.cache_bytes() / 1e6, 1)
     figures["settle_s_median"] = {k: round(float(np.median(v)), 2) for k, v in stats.items() if v}
     figures["total_seconds"] = round(time.perf_counter() - t_start, 1)
     figures["stale_or_wrong"] = len(failures)

@@ -27,7 +27,6 @@ Stable API (other baselines import it):
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -52,12 +51,11 @@ __all__ = [
     "vertex_rings",
 ]
 
-_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _cached(topology: Topology, key, build):
     """``build()`` once per ``(topology, key)``; later calls return the same object."""
-    store = _CACHE.setdefault(topology, {})
+    store = topology.derived.setdefault("baselines._common", {})
     if key not in store:
         store[key] = build()
     return store[key]

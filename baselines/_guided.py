@@ -8,7 +8,6 @@ they are built once per mesh and reused by every run, noise draw and slider chan
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -31,14 +30,13 @@ __all__ = [
     "tukey",
 ]
 
-_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 # Entries (faces x K x K) of one block of pairwise normal comparisons: ~16 MB of float64.
 _BLOCK = 1 << 21
 
 
 def _cached(topology: Topology, key, build):
-    store = _CACHE.setdefault(topology, {})
+    store = topology.derived.setdefault("baselines._guided", {})
     if key not in store:
         store[key] = build()
     return store[key]

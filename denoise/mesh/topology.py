@@ -87,6 +87,11 @@ class Topology:
     -----
     Build one per face array and pass it to every method (``topology=``) so that a
     parameter change does not rebuild the graph.  Attributes are read-only arrays.
+
+    ``derived`` is a dict in which other layers keep what they build from this
+    topology (kernel graphs, solvers, neighbourhoods), under keys of their own: it
+    lives and dies with the topology (a cache keyed *by* the topology elsewhere would
+    keep it alive through its values), and it is not pickled.
     """
 
     def __init__(self, F: np.ndarray, n_vertices: int):
@@ -99,6 +104,10 @@ class Topology:
         self.F.setflags(write=False)
         self.n_vertices = int(n_vertices)
         self.n_faces = len(F)
+        self.derived: dict = {}
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "derived": {}}
 
     # ----------------------------------------------------------------- edges
     @cached_property

@@ -38,7 +38,6 @@ from __future__ import annotations
 import hashlib
 import threading
 import time
-import weakref
 from collections.abc import Generator
 from dataclasses import dataclass
 from functools import cached_property
@@ -774,8 +773,9 @@ def denoise(V, F, *, preset: str | None = "paper", topology: Topology | None = N
     return OursSolver(topology=topology).run(V, **values)
 
 
-#: Idle solvers per topology, reused by the registry's runs (:func:`_iterate`).
-_POOL: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+#: Idle solvers of a topology (in ``topology.derived``), reused by the registry's runs
+#: (:func:`_iterate`).
+_POOL_KEY = "ours_idle_solvers"
 _POOL_LOCK = threading.Lock()
 #: Idle solvers kept per topology (each holds its work buffers: 385 MB at 618k vertices).
 POOL_IDLE = 2
@@ -789,7 +789,7 @@ def _iterate(V, F, *, topology, **params):
     them; concurrent runs on one topology get different solvers.
     """
     with _POOL_LOCK:
-        idle = _POOL.setdefault(topology, [])
+        idle = topology.derived.setdefault(_POOL_KEY, [])
         solver = idle.pop() if idle else None
     if solver is None:
         solver = OursSolver(topology=topology)
@@ -797,7 +797,7 @@ def _iterate(V, F, *, topology, **params):
         return (yield from solver.steps(V, **params))
     finally:
         with _POOL_LOCK:
-            idle = _POOL.setdefault(topology, [])
+            idle = topology.derived.setdefault(_POOL_KEY, [])
             if len(idle) < POOL_IDLE:
                 idle.append(solver)
 

@@ -29,7 +29,6 @@ Coordinates are passed per call, so a slider change re-runs without rebuilding i
 from __future__ import annotations
 
 import functools
-import weakref
 
 import numpy as np
 import scipy.sparse as sp
@@ -108,8 +107,6 @@ class KernelGraph:
     valence : numpy.ndarray
         Number of neighbours of every active vertex.
     """
-
-    _cache: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
     def __init__(self, topology: Topology, reorder: bool = False):
         for _ in self._build(topology, reorder):
@@ -217,9 +214,7 @@ class KernelGraph:
     def for_topology_steps(cls, topology: Topology, reorder: bool = False):
         """Generator form of :meth:`for_topology`: yields ``None`` between the phases of
         a construction (so that a long one can be stopped) and returns the graph."""
-        graphs = cls._cache.get(topology)
-        if graphs is None:
-            graphs = cls._cache[topology] = {}
+        graphs = topology.derived.setdefault("kernel_graphs", {})
         key = bool(reorder)
         if key not in graphs:
             graph = cls.__new__(cls)

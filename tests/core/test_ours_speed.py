@@ -120,18 +120,18 @@ def test_registry_reuses_one_solver_per_topology_and_concurrent_runs_get_their_o
     m = get_method("ours")
     ref = OursSolver(topology=topo).run(N, **{**DEFAULT, "warm_start": False})[0]
     m.run(N, F, preset="default", topology=topo, scheme="vertices")
-    pool = algorithm._POOL[topo]
+    pool = topo.derived[algorithm._POOL_KEY]
     assert len(pool) == 1
     solver = pool[0]
     res = m.run(N, F, preset="default", topology=topo, warm_start=False, scheme="vertices")
-    assert algorithm._POOL[topo] == [solver]  # taken and given back, not rebuilt
+    assert topo.derived[algorithm._POOL_KEY] == [solver]  # taken and given back, not rebuilt
     np.testing.assert_array_equal(res.U, ref)
     # two generators at once: the second gets a new solver; both give the right answer
     g1 = m.steps(N, F, preset="default", topology=topo, warm_start=False, scheme="vertices")
     g2 = m.steps(N, F, preset="default", topology=topo, warm_start=False, scheme="vertices")
     next(g1)
     next(g2)
-    assert algorithm._POOL[topo] == []
+    assert topo.derived[algorithm._POOL_KEY] == []
     out = []
     for g in (g1, g2):
         while True:
@@ -142,13 +142,13 @@ def test_registry_reuses_one_solver_per_topology_and_concurrent_runs_get_their_o
                 break
     for U in out:
         np.testing.assert_array_equal(U, ref)
-    assert len(algorithm._POOL[topo]) == 2
+    assert len(topo.derived[algorithm._POOL_KEY]) == 2
     # a closed (cancelled) run gives its solver back too
     g3 = m.steps(N, F, preset="default", topology=topo, scheme="vertices")
     next(g3)
-    assert len(algorithm._POOL[topo]) == 1
+    assert len(topo.derived[algorithm._POOL_KEY]) == 1
     g3.close()
-    assert len(algorithm._POOL[topo]) == 2
+    assert len(topo.derived[algorithm._POOL_KEY]) == 2
 
 
 def test_progress_carries_intermediate_estimates(monkeypatch):
@@ -241,3 +241,18 @@ def test_estimates_only_where_someone_can_see_them(monkeypatch):
     monkeypatch.setattr(algorithm, "estimates_wanted", lambda: False)
     gen = ours.steps(N, F, preset="default", scheme="vertices")
     assert all(p.estimate is None for p in gen)
+
+
+def test_a_topology_and_what_the_methods_built_from_it_are_freed_together():
+    import gc
+    import weakref
+
+    _, N, F = noisy_sphere()
+    topo = Topology(F, len(N))
+    for name in ("ours", "laplacian", "gnf", "bnf"):
+        get_method(name).run(N, F, topology=topo)
+    assert topo.derived  # the graphs, solvers and neighbourhoods live there
+    ref = weakref.ref(topo)
+    del topo
+    gc.collect()
+    assert ref() is None

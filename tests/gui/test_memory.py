@@ -17,8 +17,7 @@ class Payload:
 
 
 def _slow_steps(_payload, n=3):
-    for i in range(n):
-        yield i
+    yield from range(n)
     return n
 
 

@@ -119,9 +119,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     os.environ.setdefault("VTK_SILENCE_GET_VOID_POINTER_WARNINGS", "1")
     from carpal_denoise.mesh.validate import MeshError
-    from carpal_denoise.runtime import limit_blas_threads
+    from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads
 
     limit_blas_threads()  # the same reduction order as `carpal-denoise run`
+    keep_freed_memory()  # as `carpal-denoise run`: large arrays reused, not faulted again
 
     try:
         options = _options(args, parser)

@@ -108,7 +108,13 @@ PARAMS: tuple[Param, ...] = (
           help="vertices: Algorithm 1; face-normals: the balanced filter on face normals + "
           "vertex update; auto: on a noisy mesh with creases both, the whiter residual kept"),
     Param("feature_threshold", 0.02, 0.0, 1.0,
-          help="auto: share of face pairs with a guidance jump > 30 deg that selects face-normals"),
+          help="auto, detector share: share of face pairs with a guidance jump > 30 deg that selects "
+          "face-normals"),
+    Param("feature_detector", "share", kind="choice", choices=("share", "score"),
+          help="auto: share (feature_threshold) or score (jumps > 60 deg / jumps > 30 deg, "
+          "feature_score; resolution-free)"),
+    Param("feature_score", 0.3, 0.0, 1.0,
+          help="auto, detector score: crease score at or above which face-normals is tried"),
     Param("face_rounds", 12, 1, 100, kind="int",
           help="face-normals: rounds of (normal filter, vertex update)"),
     Param("face_normal_iterations", 1, 1, 20, kind="int",
@@ -182,6 +188,8 @@ PRESETS: dict[str, dict] = {
         # chosen on fandisk and block, seed 100 (docs/ours-default.md)
         "scheme": "auto",
         "feature_threshold": 0.02,
+        "feature_detector": "score",
+        "feature_score": 0.3,
         "face_rounds": 12,
         "face_normal_iterations": 1,
         "face_vertex_iterations": 2,

@@ -2,7 +2,8 @@
 
 An extension (not in the paper; off in preset ``paper``), selected by
 ``scheme='face-normals'`` (preset ``feature``), or by ``scheme='auto'`` (preset
-``default``) on a noisy mesh with creases (:func:`use_face_scheme`, :func:`auto_steps`).
+``default``) on a noisy mesh with creases (:func:`use_face_scheme`, :func:`auto_steps`;
+the detector of ``default`` is :func:`crease_score`).
 It keeps the three parts of Algorithm 1 -- a data-adaptive Gaussian kernel, symmetric
 balancing to a doubly stochastic ``W``, an implicit solve -- but applies them to the unit
 face normals on the face graph, as the two-stage feature-preserving filters do (filter
@@ -47,7 +48,7 @@ from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import cg
 from carpal_denoise.registry import Progress
 
-__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "face_filter_steps", "feature_share",
+__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "crease_score", "face_filter_steps", "feature_share",
            "auto_steps", "filter_face_normals", "guidance_normals", "residual_correlation",
            "use_face_scheme", "vertex_update"]
 
@@ -285,6 +286,20 @@ def mean_adjacent_distance(C: np.ndarray, edge_pairs: np.ndarray) -> float:
     return value if value > 0 else 1.0
 
 
+def _guidance_jumps(V: np.ndarray, F: np.ndarray, topology: Topology, smoothing: int) -> np.ndarray:
+    """Angle in degrees between the guidance normals of every edge-adjacent face pair."""
+    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
+    B = topology.face_adjacency_vertex
+    for _ in range(int(smoothing)):
+        N = _unit(B @ (area[:, None] * N))
+    P = topology.face_adjacency_edge
+    if len(P) == 0:
+        return np.zeros(0)
+    G = guidance_normals(N, area, topology)
+    cosang = np.einsum("ij,ij->i", G.take(P[:, 0], axis=0), G.take(P[:, 1], axis=0))
+    return np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+
+
 def feature_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: float = 30.0,
                   smoothing: int = 2) -> float:
     """Share of edge-adjacent face pairs whose guidance normals differ by more than ``angle``.
@@ -295,29 +310,53 @@ def feature_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: fl
     their own sides, so their guidance normals differ by about the dihedral angle;
     on a smooth surface, even a noisy one, neighbouring guidance normals stay close.
     Read on the noisy mesh alone: 0.04-0.10 on the CAD parts of the project's data,
-    0.003-0.015 on the CT bones at 0.3-0.7 noise (docs/ours-default.md).
+    0.003-0.015 on the CT bones at 0.3-0.7 noise (docs/ours-default.md), but also
+    0.04-0.06 on coarse smooth meshes (the decimated frog bone): see :func:`crease_score`.
     """
-    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
-    B = topology.face_adjacency_vertex
-    for _ in range(int(smoothing)):
-        N = _unit(B @ (area[:, None] * N))
-    P = topology.face_adjacency_edge
-    if len(P) == 0:
-        return 0.0
-    G = guidance_normals(N, area, topology)
-    cosang = np.einsum("ij,ij->i", G.take(P[:, 0], axis=0), G.take(P[:, 1], axis=0))
-    return float(np.mean(cosang < np.cos(np.radians(angle))))
+    jumps = _guidance_jumps(V, F, topology, smoothing)
+    return float(np.mean(jumps > angle)) if len(jumps) else 0.0
+
+
+def crease_score(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: float = 30.0,
+                 smoothing: int = 2) -> tuple[float, float]:
+    """How much of the mesh's large normal jumps form a separate, sharp mode.
+
+    With the guidance jumps of :func:`feature_share` over the ``P`` edge-adjacent face
+    pairs, ``w`` of them above ``angle`` and ``s`` above ``2 angle``, returns
+    ``(score, share)`` with ``score = s / (w + sqrt(P) / 2)`` and ``share = s / P``.
+    A sharp crease makes a jump of about its dihedral angle across one edge, with flat
+    sides, so its jumps gather far above ``angle`` (``s`` close to ``w``); noise and
+    the coarse sampling of a curved surface make a tail that falls off from small jumps,
+    with few past ``2 angle``.  The ratio does not scale with the resolution as a share
+    does (the term ``sqrt(P) / 2``, about the edge count of one crease line across the
+    mesh, keeps a handful of stray jumps from scoring).  Read on the noisy mesh alone:
+    0.4-0.9 on the CAD parts of the project's data, the sharp block and a cube, at most
+    0.2 on the bones, the frog bone, spheres and smooth scans (docs/ours-default.md).
+    Creases sharper than about ``180 - 2 angle`` degrees of dihedral (those that turn
+    the normal by less than about 60 degrees) count as smooth.
+    """
+    jumps = _guidance_jumps(V, F, topology, smoothing)
+    if len(jumps) == 0:
+        return 0.0, 0.0
+    wide = int(np.count_nonzero(jumps > angle))
+    sharp = int(np.count_nonzero(jumps > 2.0 * angle))
+    return sharp / (wide + 0.5 * np.sqrt(len(jumps))), sharp / len(jumps)
 
 
 def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
-    """Whether method ``ours`` runs the face-normal scheme for these parameters and mesh:
-    ``scheme='face-normals'``, or ``'auto'`` and :func:`feature_share` of ``V`` at least
-    ``feature_threshold``."""
+    """Whether method ``ours`` runs the face-normal scheme for these parameters and mesh.
+
+    ``scheme='face-normals'``; or ``'auto'`` and the detector ``feature_detector`` reads
+    creases on ``V``: ``'share'``, :func:`feature_share` at least ``feature_threshold``;
+    ``'score'``, :func:`crease_score` at least ``feature_score``.
+    """
     if p["scheme"] == "auto":
         if topology.n_faces == 0:
             return False
-        return feature_share(V, topology.F, topology) >= float(p["feature_threshold"])
-    return p["scheme"] == "face-normals"
+        if p.get("feature_detector", "share") == "score":
+            return bool(crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]))
+        return bool(feature_share(V, topology.F, topology) >= float(p["feature_threshold"]))
+    return bool(p["scheme"] == "face-normals")
 
 
 def residual_correlation(V: np.ndarray, U: np.ndarray, topology: Topology) -> float:

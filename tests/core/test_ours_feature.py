@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import icosphere
+from conftest import cube, icosphere
 
 from carpal_denoise import Topology, add_noise, get_method
-from carpal_denoise.mesh.io import read_mesh, sharp_mesh_path
+from carpal_denoise.mesh.io import default_mesh_path, read_mesh, sharp_mesh_path
 from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.normals import (
     FaceGraph,
+    crease_score,
     face_geometry,
     feature_share,
     filter_face_normals,
@@ -80,6 +81,58 @@ def test_detector_tells_creases_from_a_smooth_surface(block):
         assert crease > 0.02 > smooth, (crease, smooth)
     p = get_method("ours").resolve("default", {})
     assert use_face_scheme(add_noise(V, F, 0.5, seed=0, topology=topo), topo, p)
+
+
+def _smooth_and_creased():
+    Vs, Fs = icosphere(4)
+    frog = read_mesh(default_mesh_path())
+    smooth = {"sphere": (Vs, Fs), "ellipsoid": (Vs * [1.0, 0.6, 0.35], Fs), "frog bone": frog}
+    creased = {"cube": cube(16), "sharp block": read_mesh(sharp_mesh_path())}
+    return smooth, creased
+
+
+@pytest.mark.parametrize("model, level", [("normal", 0.3), ("normal", 0.5), ("normal", 0.7),
+                                          ("gaussian", 0.3)])
+def test_crease_score_reads_boxes_creased_and_spheres_and_the_frog_bone_smooth(model, level):
+    p = get_method("ours").resolve("default", {})
+    assert p["feature_detector"] == "score"
+    smooth, creased = _smooth_and_creased()
+    for group, expect in ((smooth, False), (creased, True)):
+        for name, (V, F) in group.items():
+            topo = Topology(F, len(V))
+            for seed in (0, 1):
+                Vn = add_noise(V, F, level, model=model, seed=seed, topology=topo)
+                score, _ = crease_score(Vn, F, topo)
+                assert use_face_scheme(Vn, topo, p) is expect, (name, seed, score)
+                # with a margin: smooth at most 0.2, creased at least 0.35 (threshold 0.3)
+                assert (score >= 0.35) if expect else (score <= 0.2), (name, seed, score)
+
+
+def test_crease_score_does_not_depend_on_the_resolution_as_the_share_does():
+    # the clean frog bone reads "creased" by the share (0.042 > 0.02), smooth by the score
+    V, F = read_mesh(default_mesh_path())
+    topo = Topology(F, len(V))
+    assert feature_share(V, F, topo) > 0.02
+    assert crease_score(V, F, topo)[0] < 0.2
+    # a cube at two resolutions: the share halves, the score stays
+    shares, scores = [], []
+    for n in (12, 24):
+        Vc, Fc = cube(n)
+        tc = Topology(Fc, len(Vc))
+        Vn = add_noise(Vc, Fc, 0.3, seed=4, topology=tc)
+        shares.append(feature_share(Vn, Fc, tc))
+        scores.append(crease_score(Vn, Fc, tc)[0])
+    assert shares[1] < 0.6 * shares[0], shares
+    assert min(scores) > 0.5 and abs(scores[1] - scores[0]) < 0.15, scores
+
+
+def test_default_on_the_noisy_frog_bone_runs_the_vertex_scheme_only():
+    V, F = read_mesh(default_mesh_path())
+    Vn = add_noise(V, F, 0.5, seed=0)
+    ours = get_method("ours")
+    res = ours.run(Vn, F, preset="default")
+    assert "residual_correlation" not in res.info  # one scheme ran
+    assert np.array_equal(res.U, ours.run(Vn, F, preset="default", scheme="vertices").U)
 
 
 def test_default_on_a_smooth_mesh_is_the_vertex_scheme_bit_for_bit():

@@ -1,0 +1,144 @@
+"""Crease detector of ``ours`` ``scheme='auto'`` (issue 14): value and decision per mesh.
+
+For every mesh and noise case prints the old statistic (:func:`feature_share`), the new
+one (:func:`crease_score`: score and share of sharp jumps), the decision of the preset
+``default`` and the detector's CPU time.  With ``--truth`` also runs the two schemes
+alone (presets ``default`` with ``scheme='vertices'`` and ``'face-normals'``) on meshes
+below 100k vertices and prints their Eo, so the decision can be checked against the
+scheme that wins (needs the clean mesh; the detector does not).
+
+Meshes: the CAD parts and all bones of ``../shared/data`` (CT carpals, radius, ulna,
+the hand bones, the 618k metacarpal), the embedded frog bone and sharp block, and
+synthetic ones: icospheres, an ellipsoid, a cube, and two "scan-like" depth-map
+surfaces on a jittered, non-uniform grid (a smooth one and a roof with a crease).
+
+Usage::
+
+    python benchmarks/bench_detector.py [--seeds 0,1,2] [--truth] [--only SUBSTRING]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+from conftest import cube, icosphere  # noqa: E402
+
+from carpal_denoise import Topology, add_noise, compute_metrics  # noqa: E402
+from carpal_denoise.mesh.io import read_mesh  # noqa: E402
+from carpal_denoise.method.algorithm import PRESETS  # noqa: E402
+from carpal_denoise.method.normals import crease_score, feature_share, use_face_scheme  # noqa: E402
+from carpal_denoise.registry import get_method  # noqa: E402
+
+DATA = ROOT.parent / "shared" / "data"
+CASES = [("normal", 0.0), ("normal", 0.3), ("normal", 0.5), ("normal", 0.7), ("gaussian", 0.3)]
+
+
+def scan_like(kind: str, n: int = 110, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """A depth map z(x, y) triangulated on a jittered grid that is denser on one side
+    (open boundary, non-uniform triangles), as a range scan gives: ``'smooth'`` is a sum of
+    broad bumps, ``'roof'`` two planes meeting at a crease plus a gentle bump."""
+    from scipy.spatial import Delaunay
+
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
+    u = u + rng.uniform(-0.3, 0.3, u.shape) / n
+    v = v + rng.uniform(-0.3, 0.3, v.shape) / n
+    x, y = np.clip(u.ravel(), 0, 1) ** 1.6, np.clip(v.ravel(), 0, 1)  # denser near x = 0
+    if kind == "smooth":
+        z = (0.25 * np.exp(-((x - 0.3) ** 2 + (y - 0.4) ** 2) / 0.05)
+             + 0.15 * np.exp(-((x - 0.7) ** 2 + (y - 0.7) ** 2) / 0.03) + 0.1 * np.sin(3 * y))
+    else:
+        z = 0.35 - 0.7 * np.abs(x - 0.5) + 0.05 * np.exp(-((y - 0.5) ** 2) / 0.1)
+    P = np.stack([x, y], axis=1)
+    F = Delaunay(P).simplices.astype(np.int64)
+    a, b, c = P[F[:, 0]], P[F[:, 1]], P[F[:, 2]]
+    area = 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
+    F = F[area > 1e-12]  # drop slivers of the hull
+    return np.stack([x, y, z], axis=1), F
+
+
+def meshes():
+    for name in ["fandisk.obj", "block.obj", "partLp.obj", "sharp_sphere.off", "rocker-arm.obj", "bumpy.off"]:
+        yield "cad", name.split(".")[0], lambda n=name: read_mesh(DATA / "cad" / n)
+    for path in sorted((DATA / "bones").glob("*.ply")):
+        yield "bone", path.stem.replace("ControlSample1_R_", "CT "), lambda p=path: read_mesh(p)
+    yield "bone", "MC3 618k", lambda: read_mesh(DATA / "large" / "MC3_loop2_618k.ply")
+    for name in ["frog_bone", "sharp_block"]:
+        yield "asset", name, lambda n=name: read_mesh(ROOT / "assets" / f"{n}.ply")
+    yield "synthetic", "icosphere(2)", lambda: icosphere(2)
+    yield "synthetic", "icosphere(4)", lambda: icosphere(4)
+    yield "synthetic", "ellipsoid", lambda: (icosphere(4)[0] * [1.0, 0.6, 0.35], icosphere(4)[1])
+    yield "synthetic", "cube(16)", lambda: cube(16)
+    yield "synthetic", "scan smooth", lambda: scan_like("smooth")
+    yield "synthetic", "scan roof", lambda: scan_like("roof")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--truth", action="store_true")
+    ap.add_argument("--only", default="")
+    args = ap.parse_args(argv)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    p = {**PRESETS["default"]}
+    ours = get_method("ours")
+    print(f"# load average at start: {open('/proc/loadavg').read().split()[:3]}", flush=True)
+    print("| set | mesh | V | case | share (old) | score | sharp share | old: creased | new: creased "
+          "| detector CPU s |" + (" Eo vertices | Eo face | winner |" if args.truth else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|" if args.truth else ""))
+    for kind, name, load in meshes():
+        if args.only and args.only not in name:
+            continue
+        try:
+            V, F = load()
+        except OSError:
+            continue
+        topo = Topology(F, len(V))
+        for model, level in CASES:
+            if level == 0.0 and seeds[0] != seeds[-1]:
+                run_seeds = seeds[:1]
+            else:
+                run_seeds = seeds
+            shares, scores, sharps, old, new, cpu, ev, ef = [], [], [], [], [], [], [], []
+            for seed in run_seeds:
+                N = add_noise(V, F, level, model=model, seed=seed, topology=topo)
+                shares.append(feature_share(N, F, topo))
+                t = time.process_time()
+                sc, sh = crease_score(N, F, topo)
+                cpu.append(time.process_time() - t)
+                scores.append(sc)
+                sharps.append(sh)
+                old.append(shares[-1] >= 0.02)
+                new.append(use_face_scheme(N, topo, p))
+                if args.truth and len(V) < 100_000 and level > 0:
+                    for scheme, out in (("vertices", ev), ("face-normals", ef)):
+                        res = ours.run(N, F, preset="default", scheme=scheme, topology=topo)
+                        out.append(compute_metrics(V, res.U, F, topology=topo).Eo_deg)
+            case = "clean" if level == 0 else f"{model[0]}{level}"
+            vote = (lambda xs: f"{sum(xs)}/{len(xs)}")
+            row = (f"| {kind} | {name} | {len(V)} | {case} | {statistics.mean(shares):.4f} | "
+                   f"{statistics.mean(scores):.3f} ({min(scores):.3f}–{max(scores):.3f}) | "
+                   f"{statistics.mean(sharps):.4f} | {vote(old)} | {vote(new)} | {statistics.median(cpu):.3f} |")
+            if args.truth:
+                if ev:
+                    a, b = statistics.mean(ev), statistics.mean(ef)
+                    row += f" {a:.2f} | {b:.2f} | {'face' if b < a else 'vertices'} |"
+                else:
+                    row += " | | |"
+            print(row, flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -4,7 +4,7 @@ For every mesh and noise case prints the old statistic (:func:`feature_share`), 
 one (:func:`crease_score`: score and share of sharp jumps), the decision of the preset
 ``default`` and the detector's CPU time.  With ``--truth`` also runs the two schemes
 alone (presets ``default`` with ``scheme='vertices'`` and ``'face-normals'``) on meshes
-below 100k vertices and prints their Eo, so the decision can be checked against the
+below 100k vertices and prints their Eo (first seed only), so the decision can be checked against the
 scheme that wins (needs the clean mesh; the detector does not).
 
 Meshes: the CAD parts and all bones of ``../shared/data`` (CT carpals, radius, ulna,
@@ -84,6 +84,10 @@ def meshes():
     yield "synthetic", "scan roof", lambda: scan_like("roof")
 
 
+def _vote(flags: list) -> str:
+    return f"{sum(flags)}/{len(flags)}"
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2")
@@ -121,15 +125,15 @@ def main(argv=None) -> int:
                 sharps.append(sh)
                 old.append(shares[-1] >= 0.02)
                 new.append(use_face_scheme(N, topo, p))
-                if args.truth and len(V) < 100_000 and level > 0:
+                if args.truth and seed == run_seeds[0] and len(V) < 100_000 and level > 0:
                     for scheme, out in (("vertices", ev), ("face-normals", ef)):
                         res = ours.run(N, F, preset="default", scheme=scheme, topology=topo)
                         out.append(compute_metrics(V, res.U, F, topology=topo).Eo_deg)
             case = "clean" if level == 0 else f"{model[0]}{level}"
-            vote = (lambda xs: f"{sum(xs)}/{len(xs)}")
             row = (f"| {kind} | {name} | {len(V)} | {case} | {statistics.mean(shares):.4f} | "
                    f"{statistics.mean(scores):.3f} ({min(scores):.3f}–{max(scores):.3f}) | "
-                   f"{statistics.mean(sharps):.4f} | {vote(old)} | {vote(new)} | {statistics.median(cpu):.3f} |")
+                   f"{statistics.mean(sharps):.4f} | {_vote(old)} | {_vote(new)} | "
+                   f"{statistics.median(cpu):.3f} |")
             if args.truth:
                 if ev:
                     a, b = statistics.mean(ev), statistics.mean(ef)

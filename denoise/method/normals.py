@@ -206,7 +206,8 @@ def _rows(topology: Topology, B: sp.csr_matrix) -> np.ndarray:
     return store["ring-rows"]
 
 
-def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np.ndarray:
+def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
+                     ratio: float | None = None) -> np.ndarray:
     """Guidance normal of every face: the mean normal of the flattest patch that holds it.
 
     The patch of face ``j`` is ``j`` with the faces sharing a vertex with it; its spread
@@ -215,6 +216,12 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np
     ``i`` (ties: lowest face index), so a face next to a crease is guided by a patch on
     its own side.  The idea is that of guided normal filtering (Zhang et al. 2015); the
     spread measure is ours, simpler than their ``D * R``.
+
+    With ``ratio`` (keyword only) a face keeps its own patch unless that patch's spread
+    exceeds ``ratio`` times the least one: on a smooth curved surface every patch has
+    about the same spread, and the own patch, centred on the face, has no offset (the
+    flattest one lies to one side and makes the filtered normals step); next to a
+    crease the own patch straddles it and spreads much more.
     """
     B = topology.face_adjacency_vertex
     S = B @ (areas[:, None] * N)
@@ -229,6 +236,9 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np
     first = np.ones(len(at), bool)
     first[1:] = rows.take(at[1:]) != rows.take(at[:-1])
     best = B.indices.take(at[first])
+    if ratio is not None:
+        own = spread <= float(ratio) * lowest + 1e-12
+        best = np.where(own, np.arange(len(best)), best)
     return _unit(S).take(best, axis=0)
 
 
@@ -415,6 +425,15 @@ def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
     return U, info
 
 
+def _guidance(N0: np.ndarray, A: np.ndarray, topology: Topology, p: dict) -> np.ndarray | None:
+    kind = p["face_guidance"]
+    if kind == "patch":
+        return guidance_normals(N0, A, topology)
+    if kind == "adaptive":
+        return guidance_normals(N0, A, topology, ratio=float(p["face_guidance_ratio"]))
+    return None
+
+
 def face_filter_steps(topology: Topology, V: np.ndarray, p: dict, *,
                       estimate_seconds: float = 0.1) -> Generator:
     """The scheme of the module docstring as a generator; returns ``(U, info)``.
@@ -438,8 +457,8 @@ def face_filter_steps(topology: Topology, V: np.ndarray, p: dict, *,
         g = filter_face_normals(graph, N0, C, iterations=int(p["face_normal_iterations"]),
                                 beta=float(p["face_beta"]), sigma_s=s_abs,
                                 sigma_r=float(p["face_sigma_r"]), range_kernel=p["face_range"],
-                                guidance=guidance_normals(N0, A, topology) if p["face_guidance"] == "patch"
-                                else None, tol=float(p["face_tol"]), records=records)
+                                guidance=_guidance(N0, A, topology, p), tol=float(p["face_tol"]),
+                                records=records)
         U = vertex_update(U, F, g, topology, int(p["face_vertex_iterations"]),
                           tangential=float(p["face_tangential"]))
         estimate = None

@@ -115,6 +115,9 @@ PARAMS: tuple[Param, ...] = (
           "feature_score; resolution-free)"),
     Param("feature_score", 0.3, 0.0, 1.0,
           help="auto, detector score: crease score at or above which face-normals is tried"),
+    Param("feature_margin", 0.03, 0.0, 1.0,
+          help="auto on a creased mesh: residual correlation the face scheme must be below the "
+          "vertex scheme's by to be kept"),
     Param("face_rounds", 12, 1, 100, kind="int",
           help="face-normals: rounds of (normal filter, vertex update)"),
     Param("face_normal_iterations", 1, 1, 20, kind="int",
@@ -194,6 +197,7 @@ PRESETS: dict[str, dict] = {
         "feature_threshold": 0.02,
         "feature_detector": "score",
         "feature_score": 0.3,
+        "feature_margin": 0.03,
         "face_rounds": 12,
         "face_normal_iterations": 1,
         "face_vertex_iterations": 2,

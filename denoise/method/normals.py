@@ -405,8 +405,9 @@ def _scaled(gen, lo: float, hi: float):
 
 
 def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
-    """``scheme='auto'`` on a mesh with creases: run both schemes, keep the one whose
-    :func:`residual_correlation` is lower; returns ``(U, info)``.
+    """``scheme='auto'`` on a mesh with creases: run both schemes, keep the face scheme
+    if its :func:`residual_correlation` is lower than the vertex scheme's by at least
+    ``feature_margin``, else the vertex scheme; returns ``(U, info)``.
 
     ``solver`` is the calling :class:`~carpal_denoise.method.algorithm.OursSolver`, ``params``
     its parameters as given.  ``info["scheme"]`` names the pick and
@@ -417,7 +418,10 @@ def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
     U_f, info_f = yield from _scaled(face_filter_steps(topology, V, solver._params(params)), 0.3, 1.0)
     scores = {"vertices": residual_correlation(V, U_v, topology),
               "face-normals": residual_correlation(V, U_f, topology)}
-    pick = "face-normals" if scores["face-normals"] <= scores["vertices"] else "vertices"
+    # the face scheme must be whiter by a margin: on finely curved parts (rocker-arm)
+    # the two scores are within 0.02 and the vertex scheme is better
+    margin = float(solver._params(params)["feature_margin"])
+    pick = "face-normals" if scores["face-normals"] + margin <= scores["vertices"] else "vertices"
     U, info = (U_f, info_f) if pick == "face-normals" else (U_v, info_v)
     info = {**info, "scheme": pick, "residual_correlation": scores}
     yield Progress(1.0, f"auto: {pick} (residual correlation {scores['vertices']:.3f} vertices, "

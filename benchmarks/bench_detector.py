@@ -37,7 +37,12 @@ from conftest import cube, icosphere  # noqa: E402
 from carpal_denoise import Topology, add_noise, compute_metrics  # noqa: E402
 from carpal_denoise.mesh.io import read_mesh  # noqa: E402
 from carpal_denoise.method.algorithm import PRESETS  # noqa: E402
-from carpal_denoise.method.normals import crease_score, feature_share, use_face_scheme  # noqa: E402
+from carpal_denoise.method.normals import (  # noqa: E402
+    auto_choice,
+    crease_score,
+    facing_share,
+    feature_share,
+)
 from carpal_denoise.registry import get_method  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
@@ -88,6 +93,10 @@ def _vote(flags: list) -> str:
     return f"{sum(flags)}/{len(flags)}"
 
 
+def _choices(picks: list) -> str:
+    return ", ".join(f"{name} {picks.count(name)}/{len(picks)}" for name in sorted(set(picks)))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0,1,2")
@@ -98,9 +107,9 @@ def main(argv=None) -> int:
     p = {**PRESETS["default"]}
     ours = get_method("ours")
     print(f"# load average at start: {open('/proc/loadavg').read().split()[:3]}", flush=True)
-    print("| set | mesh | V | case | share (old) | score | sharp share | old: creased | new: creased "
+    print("| set | mesh | V | case | share (old) | score | sharp share | facing | old: creased | new: auto "
           "| detector CPU s |" + (" Eo vertices | Eo face | winner |" if args.truth else ""))
-    print("|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|" if args.truth else ""))
+    print("|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|" if args.truth else ""))
     for kind, name, load in meshes():
         if args.only and args.only not in name:
             continue
@@ -114,17 +123,18 @@ def main(argv=None) -> int:
                 run_seeds = seeds[:1]
             else:
                 run_seeds = seeds
-            shares, scores, sharps, old, new, cpu, ev, ef = [], [], [], [], [], [], [], []
+            shares, scores, sharps, facing, old, new, cpu, ev, ef = [], [], [], [], [], [], [], [], []
             for seed in run_seeds:
                 N = add_noise(V, F, level, model=model, seed=seed, topology=topo)
                 shares.append(feature_share(N, F, topo))
                 t = time.process_time()
                 sc, sh = crease_score(N, F, topo)
+                facing.append(facing_share(N, F, topo))
                 cpu.append(time.process_time() - t)
                 scores.append(sc)
                 sharps.append(sh)
                 old.append(shares[-1] >= 0.02)
-                new.append(use_face_scheme(N, topo, p))
+                new.append(auto_choice(N, topo, p))
                 if args.truth and seed == run_seeds[0] and len(V) < 100_000 and level > 0:
                     for scheme, out in (("vertices", ev), ("face-normals", ef)):
                         res = ours.run(N, F, preset="default", scheme=scheme, topology=topo)
@@ -132,7 +142,8 @@ def main(argv=None) -> int:
             case = "clean" if level == 0 else f"{model[0]}{level}"
             row = (f"| {kind} | {name} | {len(V)} | {case} | {statistics.mean(shares):.4f} | "
                    f"{statistics.mean(scores):.3f} ({min(scores):.3f}–{max(scores):.3f}) | "
-                   f"{statistics.mean(sharps):.4f} | {_vote(old)} | {_vote(new)} | "
+                   f"{statistics.mean(sharps):.4f} | {statistics.mean(facing):.2f} | {_vote(old)} | "
+                   f"{_choices(new)} | "
                    f"{statistics.median(cpu):.3f} |")
             if args.truth:
                 if ev:

@@ -115,6 +115,9 @@ PARAMS: tuple[Param, ...] = (
           "feature_score; resolution-free)"),
     Param("feature_score", 0.3, 0.0, 1.0,
           help="auto, detector score: crease score at or above which face-normals is tried"),
+    Param("scan_facing", 0.95, 0.5, 1.01,
+          help="auto, detector score, no creases: an open mesh with this area share of normals "
+          "on one side is a range scan and takes face-normals (above 1: never)"),
     Param("feature_margin", 0.03, 0.0, 1.0,
           help="auto on a creased mesh: residual correlation the face scheme must be below the "
           "vertex scheme's by to be kept"),
@@ -198,6 +201,7 @@ PRESETS: dict[str, dict] = {
         "feature_detector": "score",
         "feature_score": 0.3,
         "feature_margin": 0.03,
+        "scan_facing": 0.95,
         "face_rounds": 12,
         "face_normal_iterations": 1,
         "face_vertex_iterations": 2,

@@ -48,9 +48,9 @@ from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import cg
 from carpal_denoise.registry import Progress
 
-__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "crease_score", "face_filter_steps", "feature_share",
-           "auto_steps", "filter_face_normals", "guidance_normals", "residual_correlation",
-           "use_face_scheme", "vertex_update"]
+__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "auto_choice", "auto_steps", "crease_score",
+           "face_filter_steps", "facing_share", "feature_share", "filter_face_normals",
+           "guidance_normals", "residual_correlation", "use_face_scheme", "vertex_update"]
 
 FACE_GRAPHS = {
     "vertex": "faces sharing a vertex (the vertex ring of a face)",
@@ -353,19 +353,52 @@ def crease_score(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: flo
     return sharp / (wide + 0.5 * np.sqrt(len(jumps))), sharp / len(jumps)
 
 
-def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
-    """Whether method ``ours`` runs the face-normal scheme for these parameters and mesh.
+def facing_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, smoothing: int = 2) -> float:
+    """Area share of the faces whose normal is within 90 degrees of the mean normal.
 
-    ``scheme='face-normals'``; or ``'auto'`` and the detector ``feature_detector`` reads
-    creases on ``V``: ``'share'``, :func:`feature_share` at least ``feature_threshold``;
-    ``'score'``, :func:`crease_score` at least ``feature_score``.
+    The face normals of ``V`` are averaged ``smoothing`` times over the vertex ring, as
+    in :func:`feature_share`, against the noise.  A range image (a depth-camera scan from
+    one viewpoint: a height field) has all its normals on the side of the camera, so it
+    reads about 1; a closed surface has a zero mean normal and an open tube (a bone cut
+    at the shaft) about 0.5; 0 for a mesh without a boundary edge (closed: not a scan).
     """
+    if topology.n_faces == 0 or not np.any(topology.edge_face_count == 1):
+        return 0.0
+    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
+    B = topology.face_adjacency_vertex
+    for _ in range(int(smoothing)):
+        N = _unit(B @ (area[:, None] * N))
+    m = (area[:, None] * N).sum(axis=0)
+    if not np.any(m):
+        return 0.0
+    total = float(area.sum())
+    return float(area[N @ m > 0].sum()) / total if total > 0 else 0.0
+
+
+def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
+    """What ``scheme='auto'`` runs on ``V``: ``'vertices'``, ``'face-normals'`` or ``'both'``.
+
+    ``'both'`` (kept by :func:`auto_steps`) where the detector ``feature_detector`` reads
+    creases; otherwise, with ``feature_detector='score'``, ``'face-normals'`` on a range
+    scan (:func:`facing_share` at least ``scan_facing``), else ``'vertices'``.
+    """
+    if topology.n_faces == 0:
+        return "vertices"
+    if p.get("feature_detector", "share") == "score":
+        if crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]):
+            return "both"
+        if facing_share(V, topology.F, topology) >= float(p["scan_facing"]):
+            return "face-normals"
+        return "vertices"
+    return "both" if feature_share(V, topology.F, topology) >= float(p["feature_threshold"]) else "vertices"
+
+
+def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
+    """Whether method ``ours`` runs the face-normal scheme (alone or beside the vertex
+    scheme) for these parameters and mesh: ``scheme='face-normals'``, or ``'auto'`` and
+    :func:`auto_choice` is not ``'vertices'``."""
     if p["scheme"] == "auto":
-        if topology.n_faces == 0:
-            return False
-        if p.get("feature_detector", "share") == "score":
-            return bool(crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]))
-        return bool(feature_share(V, topology.F, topology) >= float(p["feature_threshold"]))
+        return auto_choice(V, topology, p) != "vertices"
     return bool(p["scheme"] == "face-normals")
 
 
@@ -405,22 +438,28 @@ def _scaled(gen, lo: float, hi: float):
 
 
 def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
-    """``scheme='auto'`` on a mesh with creases: run both schemes, keep the face scheme
-    if its :func:`residual_correlation` is lower than the vertex scheme's by at least
-    ``feature_margin``, else the vertex scheme; returns ``(U, info)``.
+    """``scheme='auto'`` where :func:`auto_choice` is not ``'vertices'``; returns ``(U, info)``.
+
+    On a range scan without creases the face scheme alone; on a creased mesh both
+    schemes, keeping the face scheme if its :func:`residual_correlation` is lower than
+    the vertex scheme's by at least ``feature_margin``, else the vertex scheme.
 
     ``solver`` is the calling :class:`~carpal_denoise.method.algorithm.OursSolver`, ``params``
     its parameters as given.  ``info["scheme"]`` names the pick and
     ``info["residual_correlation"]`` holds both scores.
     """
     topology = solver.topology
+    p = solver._params(params)
+    if auto_choice(V, topology, p) == "face-normals":  # a range scan: the face scheme alone
+        U, info = yield from face_filter_steps(topology, V, p)
+        return U, {**info, "scheme": "face-normals"}
     U_v, info_v = yield from _scaled(solver.steps(V, **{**params, "scheme": "vertices"}), 0.0, 0.3)
-    U_f, info_f = yield from _scaled(face_filter_steps(topology, V, solver._params(params)), 0.3, 1.0)
+    U_f, info_f = yield from _scaled(face_filter_steps(topology, V, p), 0.3, 1.0)
     scores = {"vertices": residual_correlation(V, U_v, topology),
               "face-normals": residual_correlation(V, U_f, topology)}
     # the face scheme must be whiter by a margin: on finely curved parts (rocker-arm)
     # the two scores are within 0.02 and the vertex scheme is better
-    margin = float(solver._params(params)["feature_margin"])
+    margin = float(p["feature_margin"])
     pick = "face-normals" if scores["face-normals"] + margin <= scores["vertices"] else "vertices"
     U, info = (U_f, info_f) if pick == "face-normals" else (U_v, info_v)
     info = {**info, "scheme": pick, "residual_correlation": scores}

@@ -4,15 +4,17 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import cube, icosphere
+from conftest import cube, grid_plane, icosphere
 
-from carpal_denoise import Topology, add_noise, get_method
+from carpal_denoise import Topology, add_noise, compute_metrics, get_method
 from carpal_denoise.mesh.io import default_mesh_path, read_mesh, sharp_mesh_path
 from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.normals import (
     FaceGraph,
+    auto_choice,
     crease_score,
     face_geometry,
+    facing_share,
     feature_share,
     filter_face_normals,
     guidance_normals,
@@ -133,6 +135,56 @@ def test_default_on_the_noisy_frog_bone_runs_the_vertex_scheme_only():
     res = ours.run(Vn, F, preset="default")
     assert "residual_correlation" not in res.info  # one scheme ran
     assert np.array_equal(res.U, ours.run(Vn, F, preset="default", scheme="vertices").U)
+
+
+def _height_field(n=70, seed=3):
+    """A depth-map-like open surface: gentle bumps over a jittered grid, denser at x = 0."""
+    V, F = grid_plane(n)
+    rng = np.random.default_rng(seed)
+    V[:, :2] = np.clip(V[:, :2] + rng.uniform(-0.25, 0.25, (len(V), 2)) / n, 0.0, 1.0)
+    V[:, 0] **= 1.6
+    x, y = V[:, 0], V[:, 1]
+    V[:, 2] = 0.2 * np.exp(-((x - 0.4) ** 2 + (y - 0.5) ** 2) / 0.05) + 0.08 * np.sin(3 * y)
+    return V, F
+
+
+def test_auto_choice_sends_a_range_scan_to_the_face_scheme_and_a_cut_tube_not():
+    p = get_method("ours").resolve("default", {})
+    V, F = _height_field()
+    topo = Topology(F, len(V))
+    Vn = add_noise(V, F, 0.5, seed=0, topology=topo)
+    assert facing_share(Vn, F, topo) > 0.99
+    assert auto_choice(Vn, topo, p) == "face-normals"
+    # a sphere with its top cut off (open, normals all around): not a scan
+    Vs, Fs = icosphere(4)
+    keep = ~(Vs[Fs][:, :, 2] > 0.8).any(axis=1)
+    Fc = Fs[keep]
+    tc = Topology(Fc, len(Vs))
+    Vc = add_noise(Vs, Fc, 0.5, seed=0, topology=tc)
+    assert 0.3 < facing_share(Vc, Fc, tc) < 0.8
+    assert auto_choice(Vc, tc, p) == "vertices"
+    assert facing_share(Vs, Fs, Topology(Fs, len(Vs))) == 0.0  # closed
+    assert auto_choice(add_noise(*cube(16), 0.5, seed=0), Topology(cube(16)[1], len(cube(16)[0])),
+                       p) == "both"
+
+
+def test_default_on_a_range_scan_is_the_face_scheme_and_beats_the_vertex_scheme():
+    V, F = _height_field()
+    topo = Topology(F, len(V))
+    ours = get_method("ours")
+    err = {"auto": [], "vertices": []}
+    for seed in (0, 1):
+        Vn = add_noise(V, F, 0.5, seed=seed, topology=topo)
+        res = ours.run(Vn, F, preset="default", topology=topo)
+        assert res.info["scheme"] == "face-normals"
+        face = ours.run(Vn, F, preset="default", scheme="face-normals", topology=topo).U
+        assert np.array_equal(res.U, face)
+        err["auto"].append(compute_metrics(V, res.U, F, topology=topo).Eo_deg)
+        U = ours.run(Vn, F, preset="default", scheme="vertices", topology=topo).U
+        err["vertices"].append(compute_metrics(V, U, F, topology=topo).Eo_deg)
+    # measured: 3.20 deg against 3.28 (on benchmarks/bench_detector.py's finer scan-like
+    # meshes 6-20 % lower); the face scheme is not worse on a smooth height field
+    assert np.mean(err["auto"]) < 0.99 * np.mean(err["vertices"]), err
 
 
 def test_default_on_a_smooth_mesh_is_the_vertex_scheme_bit_for_bit():

@@ -12,7 +12,7 @@ Usage::
     python benchmarks/bench_ours_feature.py bones [--methods ours,gnf,rmd,bnf]
 
 Prints a Markdown table per mesh and case (mean Eo over the seeds, median CPU s), and for
-``ours`` with ``scheme='auto'`` which scheme the detector chose.
+the crease score of the detector of ``scheme='auto'`` (:func:`crease_score`, mean over seeds).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ if str(ROOT) not in sys.path:
 
 from carpal_denoise import Topology, add_noise, compute_metrics  # noqa: E402
 from carpal_denoise.mesh.io import read_mesh  # noqa: E402
-from carpal_denoise.method.normals import feature_share  # noqa: E402
+from carpal_denoise.method.normals import crease_score  # noqa: E402
 from carpal_denoise.registry import get_method  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
@@ -61,28 +61,28 @@ def main(argv=None) -> int:
         for model, level in cases:
             err: dict = {s: [] for s in specs}
             cpu: dict = {s: [] for s in specs}
-            shares = []
+            scores = []
             for seed in seeds:
                 N = add_noise(V, F, level, model=model, seed=seed, topology=topo)
-                shares.append(feature_share(N, F, topo))
+                scores.append(crease_score(N, F, topo)[0])
                 for name, preset in specs:
                     t = time.process_time()
                     res = get_method(name).run(N, F, preset=preset, topology=topo)
                     cpu[(name, preset)].append(time.process_time() - t)
                     err[(name, preset)].append(compute_metrics(V, res.U, F, topology=topo).Eo_deg)
-            row = {"mesh": path.stem, "case": f"{model} {level}", "share": statistics.mean(shares)}
+            row = {"mesh": path.stem, "case": f"{model} {level}", "score": statistics.mean(scores)}
             for s in specs:
                 row[s] = (statistics.mean(err[s]), statistics.median(cpu[s]))
             rows.append(row)
-            print(f"{path.stem} {model} {level} share {row['share']:.4f} "
+            print(f"{path.stem} {model} {level} crease score {row['score']:.3f} "
                   + " ".join(f"{n}:{p} {row[(n, p)][0]:.2f} ({row[(n, p)][1]:.2f}s)" for n, p in specs),
                   file=sys.stderr, flush=True)
     head = " | ".join(f"{n}" + ("" if p == "default" else f":{p}") for n, p in specs)
-    print(f"| mesh | case | feature share | {head} |")
+    print(f"| mesh | case | crease score | {head} |")
     print("|---|---|---|" + "---|" * len(specs))
     for row in rows:
         cells = " | ".join(f"{row[s][0]:.2f} ({row[s][1]:.2f} s)" for s in specs)
-        print(f"| {row['mesh']} | {row['case']} | {row['share']:.4f} | {cells} |")
+        print(f"| {row['mesh']} | {row['case']} | {row['score']:.3f} | {cells} |")
     return 0
 
 

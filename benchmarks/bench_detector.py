@@ -14,7 +14,7 @@ surfaces on a jittered, non-uniform grid (a smooth one and a roof with a crease)
 
 Usage::
 
-    python benchmarks/bench_detector.py [--seeds 0,1,2] [--truth] [--only SUBSTRING]
+    python benchmarks/bench_detector.py [--seeds 0,1,2] [--truth] [--only SUBSTRING] [--subdivided]
 """
 
 from __future__ import annotations
@@ -73,7 +73,23 @@ def scan_like(kind: str, n: int = 110, seed: int = 7) -> tuple[np.ndarray, np.nd
     return np.stack([x, y, z], axis=1), F
 
 
-def meshes():
+def midpoint_subdivision(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Every triangle split in four at its edge midpoints (same shape, 4x the faces)."""
+    topo = Topology(F, len(V))
+    W = np.concatenate([V, V[topo.edges].mean(axis=1)])
+    ab, bc, ca = (topo.face_edges + topo.n_vertices).T
+    a, b, c = F.T
+    return W, np.concatenate([np.stack(t, 1) for t in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))])
+
+
+def meshes(subdivided: bool = False):
+    if subdivided:  # the resolution check: the same shapes at 4x the faces
+        for rel in ["cad/fandisk.obj", "cad/block.obj", "bones/ControlSample1_R_Pisiform.ply"]:
+            name = Path(rel).stem.replace("ControlSample1_R_", "CT ")
+            yield "subdivided", f"{name} x4", lambda r=rel: midpoint_subdivision(*read_mesh(DATA / r))
+        frog = ROOT / "assets" / "frog_bone.ply"
+        yield "subdivided", "frog_bone x4", lambda: midpoint_subdivision(*read_mesh(frog))
+        return
     for name in ["fandisk.obj", "block.obj", "partLp.obj", "sharp_sphere.off", "rocker-arm.obj", "bumpy.off"]:
         yield "cad", name.split(".")[0], lambda n=name: read_mesh(DATA / "cad" / n)
     for path in sorted((DATA / "bones").glob("*.ply")):
@@ -102,6 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--truth", action="store_true")
     ap.add_argument("--only", default="")
+    ap.add_argument("--subdivided", action="store_true",
+                    help="instead: fandisk, block, the CT pisiform and the frog bone, subdivided once")
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",")]
     p = {**PRESETS["default"]}
@@ -110,7 +128,7 @@ def main(argv=None) -> int:
     print("| set | mesh | V | case | share (old) | score | sharp share | facing | old: creased | new: auto "
           "| detector CPU s |" + (" Eo vertices | Eo face | winner |" if args.truth else ""))
     print("|---|---|---|---|---|---|---|---|---|---|---|" + ("---|---|---|" if args.truth else ""))
-    for kind, name, load in meshes():
+    for kind, name, load in meshes(args.subdivided):
         if args.only and args.only not in name:
             continue
         try:

@@ -2,7 +2,8 @@
 
 An extension (not in the paper; off in preset ``paper``), selected by
 ``scheme='face-normals'`` (preset ``feature``), or by ``scheme='auto'`` (preset
-``default``) on a noisy mesh with creases (:func:`use_face_scheme`, :func:`auto_steps`).
+``default``) on a noisy mesh with creases (:func:`use_face_scheme`, :func:`auto_steps`;
+the detector of ``default`` is :func:`crease_score`).
 It keeps the three parts of Algorithm 1 -- a data-adaptive Gaussian kernel, symmetric
 balancing to a doubly stochastic ``W``, an implicit solve -- but applies them to the unit
 face normals on the face graph, as the two-stage feature-preserving filters do (filter
@@ -47,9 +48,9 @@ from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import cg
 from carpal_denoise.registry import Progress
 
-__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "face_filter_steps", "feature_share",
-           "auto_steps", "filter_face_normals", "guidance_normals", "residual_correlation",
-           "use_face_scheme", "vertex_update"]
+__all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "auto_choice", "auto_steps", "crease_score",
+           "face_filter_steps", "facing_share", "feature_share", "filter_face_normals",
+           "guidance_normals", "residual_correlation", "use_face_scheme", "vertex_update"]
 
 FACE_GRAPHS = {
     "vertex": "faces sharing a vertex (the vertex ring of a face)",
@@ -205,7 +206,8 @@ def _rows(topology: Topology, B: sp.csr_matrix) -> np.ndarray:
     return store["ring-rows"]
 
 
-def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np.ndarray:
+def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
+                     ratio: float | None = None) -> np.ndarray:
     """Guidance normal of every face: the mean normal of the flattest patch that holds it.
 
     The patch of face ``j`` is ``j`` with the faces sharing a vertex with it; its spread
@@ -214,6 +216,12 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np
     ``i`` (ties: lowest face index), so a face next to a crease is guided by a patch on
     its own side.  The idea is that of guided normal filtering (Zhang et al. 2015); the
     spread measure is ours, simpler than their ``D * R``.
+
+    With ``ratio`` (keyword only) a face keeps its own patch unless that patch's spread
+    exceeds ``ratio`` times the least one: on a smooth curved surface every patch has
+    about the same spread, and the own patch, centred on the face, has no offset (the
+    flattest one lies to one side and makes the filtered normals step); next to a
+    crease the own patch straddles it and spreads much more.
     """
     B = topology.face_adjacency_vertex
     S = B @ (areas[:, None] * N)
@@ -228,6 +236,9 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology) -> np
     first = np.ones(len(at), bool)
     first[1:] = rows.take(at[1:]) != rows.take(at[:-1])
     best = B.indices.take(at[first])
+    if ratio is not None:
+        own = spread <= float(ratio) * lowest + 1e-12
+        best = np.where(own, np.arange(len(best)), best)
     return _unit(S).take(best, axis=0)
 
 
@@ -285,6 +296,20 @@ def mean_adjacent_distance(C: np.ndarray, edge_pairs: np.ndarray) -> float:
     return value if value > 0 else 1.0
 
 
+def _guidance_jumps(V: np.ndarray, F: np.ndarray, topology: Topology, smoothing: int) -> np.ndarray:
+    """Angle in degrees between the guidance normals of every edge-adjacent face pair."""
+    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
+    B = topology.face_adjacency_vertex
+    for _ in range(int(smoothing)):
+        N = _unit(B @ (area[:, None] * N))
+    P = topology.face_adjacency_edge
+    if len(P) == 0:
+        return np.zeros(0)
+    G = guidance_normals(N, area, topology)
+    cosang = np.einsum("ij,ij->i", G.take(P[:, 0], axis=0), G.take(P[:, 1], axis=0))
+    return np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
+
+
 def feature_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: float = 30.0,
                   smoothing: int = 2) -> float:
     """Share of edge-adjacent face pairs whose guidance normals differ by more than ``angle``.
@@ -295,29 +320,86 @@ def feature_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: fl
     their own sides, so their guidance normals differ by about the dihedral angle;
     on a smooth surface, even a noisy one, neighbouring guidance normals stay close.
     Read on the noisy mesh alone: 0.04-0.10 on the CAD parts of the project's data,
-    0.003-0.015 on the CT bones at 0.3-0.7 noise (docs/ours-default.md).
+    0.003-0.015 on the CT bones at 0.3-0.7 noise (docs/ours-default.md), but also
+    0.04-0.06 on coarse smooth meshes (the decimated frog bone): see :func:`crease_score`.
     """
+    jumps = _guidance_jumps(V, F, topology, smoothing)
+    return float(np.mean(jumps > angle)) if len(jumps) else 0.0
+
+
+def crease_score(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: float = 30.0,
+                 smoothing: int = 2) -> tuple[float, float]:
+    """How much of the mesh's large normal jumps form a separate, sharp mode.
+
+    With the guidance jumps of :func:`feature_share` over the ``P`` edge-adjacent face
+    pairs, ``w`` of them above ``angle`` and ``s`` above ``2 angle``, returns
+    ``(score, share)`` with ``score = s / (w + sqrt(P) / 2)`` and ``share = s / P``.
+    A sharp crease makes a jump of about its dihedral angle across one edge, with flat
+    sides, so its jumps gather far above ``angle`` (``s`` close to ``w``); noise and
+    the coarse sampling of a curved surface make a tail that falls off from small jumps,
+    with few past ``2 angle``.  The ratio does not scale with the resolution as a share
+    does (the term ``sqrt(P) / 2``, about the edge count of one crease line across the
+    mesh, keeps a handful of stray jumps from scoring).  Read on the noisy mesh alone:
+    0.4-0.9 on the CAD parts of the project's data, the sharp block and a cube, at most
+    0.2 on the bones, the frog bone, spheres and smooth scans (docs/ours-default.md).
+    Creases sharper than about ``180 - 2 angle`` degrees of dihedral (those that turn
+    the normal by less than about 60 degrees) count as smooth.
+    """
+    jumps = _guidance_jumps(V, F, topology, smoothing)
+    if len(jumps) == 0:
+        return 0.0, 0.0
+    wide = int(np.count_nonzero(jumps > angle))
+    sharp = int(np.count_nonzero(jumps > 2.0 * angle))
+    return sharp / (wide + 0.5 * np.sqrt(len(jumps))), sharp / len(jumps)
+
+
+def facing_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, smoothing: int = 2) -> float:
+    """Area share of the faces whose normal is within 90 degrees of the mean normal.
+
+    The face normals of ``V`` are averaged ``smoothing`` times over the vertex ring, as
+    in :func:`feature_share`, against the noise.  A range image (a depth-camera scan from
+    one viewpoint: a height field) has all its normals on the side of the camera, so it
+    reads about 1; a closed surface has a zero mean normal and an open tube (a bone cut
+    at the shaft) about 0.5; 0 for a mesh without a boundary edge (closed: not a scan).
+    """
+    if topology.n_faces == 0 or not np.any(topology.edge_face_count == 1):
+        return 0.0
     N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
     B = topology.face_adjacency_vertex
     for _ in range(int(smoothing)):
         N = _unit(B @ (area[:, None] * N))
-    P = topology.face_adjacency_edge
-    if len(P) == 0:
+    m = (area[:, None] * N).sum(axis=0)
+    if not np.any(m):
         return 0.0
-    G = guidance_normals(N, area, topology)
-    cosang = np.einsum("ij,ij->i", G.take(P[:, 0], axis=0), G.take(P[:, 1], axis=0))
-    return float(np.mean(cosang < np.cos(np.radians(angle))))
+    total = float(area.sum())
+    return float(area[N @ m > 0].sum()) / total if total > 0 else 0.0
+
+
+def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
+    """What ``scheme='auto'`` runs on ``V``: ``'vertices'``, ``'face-normals'`` or ``'both'``.
+
+    ``'both'`` (kept by :func:`auto_steps`) where the detector ``feature_detector`` reads
+    creases; otherwise, with ``feature_detector='score'``, ``'face-normals'`` on a range
+    scan (:func:`facing_share` at least ``scan_facing``), else ``'vertices'``.
+    """
+    if topology.n_faces == 0:
+        return "vertices"
+    if p.get("feature_detector", "share") == "score":
+        if crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]):
+            return "both"
+        if facing_share(V, topology.F, topology) >= float(p["scan_facing"]):
+            return "face-normals"
+        return "vertices"
+    return "both" if feature_share(V, topology.F, topology) >= float(p["feature_threshold"]) else "vertices"
 
 
 def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
-    """Whether method ``ours`` runs the face-normal scheme for these parameters and mesh:
-    ``scheme='face-normals'``, or ``'auto'`` and :func:`feature_share` of ``V`` at least
-    ``feature_threshold``."""
+    """Whether method ``ours`` runs the face-normal scheme (alone or beside the vertex
+    scheme) for these parameters and mesh: ``scheme='face-normals'``, or ``'auto'`` and
+    :func:`auto_choice` is not ``'vertices'``."""
     if p["scheme"] == "auto":
-        if topology.n_faces == 0:
-            return False
-        return feature_share(V, topology.F, topology) >= float(p["feature_threshold"])
-    return p["scheme"] == "face-normals"
+        return auto_choice(V, topology, p) != "vertices"
+    return bool(p["scheme"] == "face-normals")
 
 
 def residual_correlation(V: np.ndarray, U: np.ndarray, topology: Topology) -> float:
@@ -356,24 +438,43 @@ def _scaled(gen, lo: float, hi: float):
 
 
 def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
-    """``scheme='auto'`` on a mesh with creases: run both schemes, keep the one whose
-    :func:`residual_correlation` is lower; returns ``(U, info)``.
+    """``scheme='auto'`` where :func:`auto_choice` is not ``'vertices'``; returns ``(U, info)``.
+
+    On a range scan without creases the face scheme alone; on a creased mesh both
+    schemes, keeping the face scheme if its :func:`residual_correlation` is lower than
+    the vertex scheme's by at least ``feature_margin``, else the vertex scheme.
 
     ``solver`` is the calling :class:`~carpal_denoise.method.algorithm.OursSolver`, ``params``
     its parameters as given.  ``info["scheme"]`` names the pick and
     ``info["residual_correlation"]`` holds both scores.
     """
     topology = solver.topology
+    p = solver._params(params)
+    if auto_choice(V, topology, p) == "face-normals":  # a range scan: the face scheme alone
+        U, info = yield from face_filter_steps(topology, V, p)
+        return U, {**info, "scheme": "face-normals"}
     U_v, info_v = yield from _scaled(solver.steps(V, **{**params, "scheme": "vertices"}), 0.0, 0.3)
-    U_f, info_f = yield from _scaled(face_filter_steps(topology, V, solver._params(params)), 0.3, 1.0)
+    U_f, info_f = yield from _scaled(face_filter_steps(topology, V, p), 0.3, 1.0)
     scores = {"vertices": residual_correlation(V, U_v, topology),
               "face-normals": residual_correlation(V, U_f, topology)}
-    pick = "face-normals" if scores["face-normals"] <= scores["vertices"] else "vertices"
+    # the face scheme must be whiter by a margin: on finely curved parts (rocker-arm)
+    # the two scores are within 0.02 and the vertex scheme is better
+    margin = float(p["feature_margin"])
+    pick = "face-normals" if scores["face-normals"] + margin <= scores["vertices"] else "vertices"
     U, info = (U_f, info_f) if pick == "face-normals" else (U_v, info_v)
     info = {**info, "scheme": pick, "residual_correlation": scores}
     yield Progress(1.0, f"auto: {pick} (residual correlation {scores['vertices']:.3f} vertices, "
                    f"{scores['face-normals']:.3f} face normals)", info["iterations"])
     return U, info
+
+
+def _guidance(N0: np.ndarray, A: np.ndarray, topology: Topology, p: dict) -> np.ndarray | None:
+    kind = p["face_guidance"]
+    if kind == "patch":
+        return guidance_normals(N0, A, topology)
+    if kind == "adaptive":
+        return guidance_normals(N0, A, topology, ratio=float(p["face_guidance_ratio"]))
+    return None
 
 
 def face_filter_steps(topology: Topology, V: np.ndarray, p: dict, *,
@@ -399,8 +500,8 @@ def face_filter_steps(topology: Topology, V: np.ndarray, p: dict, *,
         g = filter_face_normals(graph, N0, C, iterations=int(p["face_normal_iterations"]),
                                 beta=float(p["face_beta"]), sigma_s=s_abs,
                                 sigma_r=float(p["face_sigma_r"]), range_kernel=p["face_range"],
-                                guidance=guidance_normals(N0, A, topology) if p["face_guidance"] == "patch"
-                                else None, tol=float(p["face_tol"]), records=records)
+                                guidance=_guidance(N0, A, topology, p), tol=float(p["face_tol"]),
+                                records=records)
         U = vertex_update(U, F, g, topology, int(p["face_vertex_iterations"]),
                           tangential=float(p["face_tangential"]))
         estimate = None

@@ -32,7 +32,7 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
-from conftest import cube, icosphere  # noqa: E402
+from conftest import cube, icosphere, scan_like  # noqa: E402
 
 from carpal_denoise import Topology, add_noise, compute_metrics  # noqa: E402
 from carpal_denoise.mesh.io import read_mesh  # noqa: E402
@@ -47,30 +47,6 @@ from carpal_denoise.registry import get_method  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data"
 CASES = [("normal", 0.0), ("normal", 0.3), ("normal", 0.5), ("normal", 0.7), ("gaussian", 0.3)]
-
-
-def scan_like(kind: str, n: int = 110, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
-    """A depth map z(x, y) triangulated on a jittered grid that is denser on one side
-    (open boundary, non-uniform triangles), as a range scan gives: ``'smooth'`` is a sum of
-    broad bumps, ``'roof'`` two planes meeting at a crease plus a gentle bump."""
-    from scipy.spatial import Delaunay
-
-    rng = np.random.default_rng(seed)
-    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n), indexing="ij")
-    u = u + rng.uniform(-0.3, 0.3, u.shape) / n
-    v = v + rng.uniform(-0.3, 0.3, v.shape) / n
-    x, y = np.clip(u.ravel(), 0, 1) ** 1.6, np.clip(v.ravel(), 0, 1)  # denser near x = 0
-    if kind == "smooth":
-        z = (0.25 * np.exp(-((x - 0.3) ** 2 + (y - 0.4) ** 2) / 0.05)
-             + 0.15 * np.exp(-((x - 0.7) ** 2 + (y - 0.7) ** 2) / 0.03) + 0.1 * np.sin(3 * y))
-    else:
-        z = 0.35 - 0.7 * np.abs(x - 0.5) + 0.05 * np.exp(-((y - 0.5) ** 2) / 0.1)
-    P = np.stack([x, y], axis=1)
-    F = Delaunay(P).simplices.astype(np.int64)
-    a, b, c = P[F[:, 0]], P[F[:, 1]], P[F[:, 2]]
-    area = 0.5 * np.abs((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
-    F = F[area > 1e-12]  # drop slivers of the hull
-    return np.stack([x, y, z], axis=1), F
 
 
 def midpoint_subdivision(V: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

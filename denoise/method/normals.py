@@ -37,7 +37,6 @@ The face graph depends only on the connectivity and is cached per topology.
 from __future__ import annotations
 
 import time
-import weakref
 from collections.abc import Generator
 
 import numpy as np
@@ -61,7 +60,6 @@ FACE_RANGES = {
     "tukey": "(1 - (|g_i - g_j| / sigma_r)^2)^2 below sigma_r, 0 above (edge stopping)",
 }
 
-_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
@@ -119,8 +117,8 @@ class FaceGraph:
 
     @classmethod
     def for_topology(cls, topology: Topology, kind: str) -> FaceGraph:
-        """The graph of ``topology`` (built once, cached weakly with it)."""
-        store = _CACHE.setdefault(topology, {})
+        """The graph of ``topology`` (built once, kept in ``topology.derived``)."""
+        store = topology.derived.setdefault("method.normals", {})
         key = ("face-graph", kind)
         if key not in store:
             store[key] = cls(topology, kind)
@@ -200,7 +198,7 @@ def filter_face_normals(graph: FaceGraph, N0: np.ndarray, C: np.ndarray, *, iter
 
 def _rows(topology: Topology, B: sp.csr_matrix) -> np.ndarray:
     """Row index of every stored entry of ``B`` (cached with the topology)."""
-    store = _CACHE.setdefault(topology, {})
+    store = topology.derived.setdefault("method.normals", {})
     if "ring-rows" not in store:
         store["ring-rows"] = np.repeat(np.arange(B.shape[0]), np.diff(B.indptr))
     return store["ring-rows"]

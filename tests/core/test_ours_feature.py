@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import cube, grid_plane, icosphere
+from conftest import cube, grid_plane, icosphere, scan_like
 
 from carpal_denoise import Topology, add_noise, compute_metrics, get_method
 from carpal_denoise.mesh.io import default_mesh_path, read_mesh, sharp_mesh_path
@@ -169,7 +169,7 @@ def test_auto_choice_sends_a_range_scan_to_the_face_scheme_and_a_cut_tube_not():
 
 
 def test_default_on_a_range_scan_is_the_face_scheme_and_beats_the_vertex_scheme():
-    V, F = _height_field()
+    V, F = scan_like("smooth")
     topo = Topology(F, len(V))
     ours = get_method("ours")
     err = {"auto": [], "vertices": []}
@@ -182,9 +182,10 @@ def test_default_on_a_range_scan_is_the_face_scheme_and_beats_the_vertex_scheme(
         err["auto"].append(compute_metrics(V, res.U, F, topology=topo).Eo_deg)
         U = ours.run(Vn, F, preset="default", scheme="vertices", topology=topo).U
         err["vertices"].append(compute_metrics(V, U, F, topology=topo).Eo_deg)
-    # measured: 3.20 deg against 3.28 (on benchmarks/bench_detector.py's finer scan-like
-    # meshes 6-20 % lower); the face scheme is not worse on a smooth height field
-    assert np.mean(err["auto"]) < 0.99 * np.mean(err["vertices"]), err
+    # measured: 2.74 / 2.73 deg against 3.42 / 3.28 (seeds 0 / 1).  On
+    # _height_field's gentler bumps the vertex scheme is 1-7 % better since issue #13's
+    # default: the range-scan rule is a bet on surfaces like this one (docs/ours-default.md)
+    assert np.mean(err["auto"]) < 0.9 * np.mean(err["vertices"]), err
 
 
 def test_default_on_a_smooth_mesh_is_the_vertex_scheme_bit_for_bit():

@@ -251,6 +251,7 @@ def test_a_topology_and_what_the_methods_built_from_it_are_freed_together():
     topo = Topology(F, len(N))
     for name in ("ours", "laplacian", "gnf", "bnf"):
         get_method(name).run(N, F, topology=topo)
+    get_method("ours").run(N, F, topology=topo, preset="feature")  # the face graph too
     assert topo.derived  # the graphs, solvers and neighbourhoods live there
     ref = weakref.ref(topo)
     del topo

@@ -237,7 +237,8 @@ def test_estimates_only_where_someone_can_see_them(monkeypatch):
     ours = get_method("ours")
     shown = []
     ours.run(N, F, preset="default", scheme="vertices", callback=shown.append)
-    assert sum(p.estimate is not None for p in shown) == 23  # every outer iteration but the last
+    steps = DEFAULT["outer_iterations"] * (1 + DEFAULT["feedback_rounds"])
+    assert sum(p.estimate is not None for p in shown) == steps - 1  # every outer iteration but the last
     monkeypatch.setattr(algorithm, "estimates_wanted", lambda: False)
     gen = ours.steps(N, F, preset="default", scheme="vertices")
     assert all(p.estimate is None for p in gen)

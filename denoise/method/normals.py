@@ -36,6 +36,7 @@ The face graph depends only on the connectivity and is cached per topology.
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Generator
 
@@ -382,13 +383,32 @@ def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
     """
     if topology.n_faces == 0:
         return "vertices"
+    V = np.ascontiguousarray(V, dtype=np.float64)
+    # the last decision of this topology, for the same input and detector parameters (a
+    # slider change of another parameter, or the second call of one run, reads it)
+    key = (hashlib.blake2b(V.data, digest_size=16).digest(),
+           *(p.get(name) for name in ("feature_detector", "feature_score", "scan_facing",
+                                      "feature_threshold")))
+    last = topology.derived.get("method.normals.choice")
+    if last is not None and last[0] == key:
+        return last[1]
     if p.get("feature_detector", "share") == "score":
         if crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]):
-            return "both"
-        if facing_share(V, topology.F, topology) >= float(p["scan_facing"]):
-            return "face-normals"
-        return "vertices"
-    return "both" if feature_share(V, topology.F, topology) >= float(p["feature_threshold"]) else "vertices"
+            choice = "both"
+        elif facing_share(V, topology.F, topology) >= float(p["scan_facing"]):
+            choice = "face-normals"
+        else:
+            choice = "vertices"
+    else:
+        share = feature_share(V, topology.F, topology)
+        choice = "both" if share >= float(p["feature_threshold"]) else "vertices"
+    topology.derived["method.normals.choice"] = (key, choice)
+    if choice == "vertices":
+        # the vertex scheme needs none of the detector's face-ring arrays (about 320 MB at
+        # 1.2M faces): free them before its solver allocates; they are rebuilt on demand
+        topology.__dict__.pop("face_adjacency_vertex", None)
+        topology.derived.get("method.normals", {}).pop("ring-rows", None)
+    return choice
 
 
 def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:

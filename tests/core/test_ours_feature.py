@@ -270,3 +270,30 @@ def test_auto_runs_both_schemes_on_a_creased_mesh_and_keeps_the_whiter_residual(
     assert scores["face-normals"] < scores["vertices"]
     face = get_method("ours").run(Vn, F, preset="default", scheme="face-normals", topology=topo).U
     assert np.array_equal(res.U, face)
+
+
+def test_auto_choice_is_kept_per_input_and_frees_the_detector_arrays_on_a_smooth_mesh(monkeypatch):
+    from carpal_denoise.method import normals
+
+    V, F = icosphere(4)
+    topo = Topology(F, len(V))
+    p = get_method("ours").resolve("default", {})
+    Vn = add_noise(V, F, 0.5, seed=1, topology=topo)
+    assert auto_choice(Vn, topo, p) == "vertices"
+    # the face-ring matrix the detector built is not kept for the vertex scheme
+    assert "face_adjacency_vertex" not in topo.__dict__
+    key, choice = topo.derived["method.normals.choice"]
+    assert choice == "vertices"
+    score = normals.crease_score
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return score(*args, **kwargs)
+
+    calls = []
+    monkeypatch.setattr(normals, "crease_score", counted)
+    assert auto_choice(Vn, topo, p) == "vertices"
+    assert calls == []  # read back, not recomputed
+    # another input is read again
+    auto_choice(Vn * 1.001, topo, p)
+    assert calls == [1] and topo.derived["method.normals.choice"][0] != key

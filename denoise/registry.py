@@ -54,6 +54,7 @@ __all__ = [
     "load_errors",
     "PluginWarning",
     "ENTRY_POINT_GROUP",
+    "drain",
     "estimates_wanted",
 ]
 
@@ -185,6 +186,18 @@ class Progress:
 
 
 _ESTIMATES = contextvars.ContextVar("carpal_denoise_estimates", default=True)
+
+
+def drain(gen: Generator, callback: Callable[[Any], Any] | None = None):
+    """Run the generator ``gen`` to its end, ``callback(item)`` on every item it yields;
+    return its return value."""
+    while True:
+        try:
+            item = next(gen)
+        except StopIteration as stop:
+            return stop.value
+        if callback is not None:
+            callback(item)
 
 
 def estimates_wanted() -> bool:
@@ -363,13 +376,7 @@ class Method:
         gen = self.steps(V, F, preset=preset, topology=topology, **overrides)
         token = _ESTIMATES.set(callback is not None)
         try:
-            while True:
-                try:
-                    progress = next(gen)
-                except StopIteration as stop:
-                    return stop.value
-                if callback is not None:
-                    callback(progress)
+            return drain(gen, callback)
         finally:
             _ESTIMATES.reset(token)
             gen.close()

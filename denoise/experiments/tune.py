@@ -43,7 +43,7 @@ import numpy as np
 from carpal_denoise.evaluation.metrics import face_normal_error
 from carpal_denoise.evaluation.noise import add_noise
 from carpal_denoise.mesh.validate import MeshError
-from carpal_denoise.registry import Method, Param, Progress, get_method
+from carpal_denoise.registry import Method, Param, Progress, drain, get_method
 
 __all__ = [
     "TUNE_SEED",
@@ -435,10 +435,4 @@ def tune(
     """
     gen = tune_steps(method, case, preset=preset, params=params, budget=budget, seed=seed,
                      max_eval_seconds=max_eval_seconds, time_budget=time_budget)
-    while True:
-        try:
-            p = next(gen)
-        except StopIteration as stop:
-            return stop.value
-        if callback is not None:
-            callback(p)
+    return drain(gen, callback)

@@ -57,7 +57,7 @@ from carpal_denoise.method.normals import (
     use_face_scheme,
 )
 from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
-from carpal_denoise.registry import Method, Param, Progress, estimates_wanted
+from carpal_denoise.registry import Method, Param, Progress, drain, estimates_wanted
 
 __all__ = ["OursSolver", "denoise", "OURS", "PARAMS", "PRESETS"]
 
@@ -578,13 +578,7 @@ class OursSolver:
         p = _checked if _checked is not None else self._params(params)
         U = np.ascontiguousarray(U, dtype=np.float64)
         V = U if V is None else np.ascontiguousarray(V, dtype=np.float64)
-        gen = self._assemble_steps(self.graph, U, V, x0, p)
-        while True:
-            try:
-                next(gen)
-            except StopIteration as stop:
-                ops, _ = stop.value
-                break
+        ops, _ = drain(self._assemble_steps(self.graph, U, V, x0, p))
         return ops
 
     def _throttle(self, gen, clock, fraction, where, run=None):
@@ -734,12 +728,7 @@ class OursSolver:
 
     def run(self, V, **params) -> tuple[np.ndarray, dict]:
         """Run all outer iterations; return ``(U, info)`` (see :meth:`steps`)."""
-        gen = self.steps(V, **params)
-        while True:
-            try:
-                next(gen)
-            except StopIteration as stop:
-                return stop.value
+        return drain(self.steps(V, **params))
 
 
 def _right_hand_side(A, V, alpha: float, beta: float, work: Workspace):

@@ -140,3 +140,22 @@ def slow_method():
     SLOW_CLOSED.clear()
     yield SimpleNamespace(method=m, closed=SLOW_CLOSED)
     registry.unregister(SLOW)
+
+
+@pytest.fixture
+def open_window(qtbot, tmp_path):
+    """``open_window(**viewer_options)``: a shown MainWindow with its own settings file,
+    returned once every run it started has finished."""
+    from PySide6.QtCore import QSettings
+
+    from carpal_denoise.app.main_window import MainWindow, ViewerOptions
+
+    def open_(**options):
+        settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
+        win = MainWindow(ViewerOptions(**options), settings=settings)
+        qtbot.addWidget(win)
+        with qtbot.waitSignal(win.all_finished, timeout=90000):
+            win.show()
+        return win
+
+    return open_

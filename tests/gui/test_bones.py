@@ -10,9 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from PySide6.QtCore import QSettings
 
-from carpal_denoise.app.main_window import MainWindow, ViewerOptions
 from carpal_denoise.app.state import NoiseSettings
 from carpal_denoise.evaluation.pipeline import evaluate, load_case
 
@@ -40,14 +38,10 @@ def _cli(path, noise, row):
     return out
 
 
-def test_bone_list_keeps_each_bone(qtbot, tmp_path, bones):
+def test_bone_list_keeps_each_bone(qtbot, tmp_path, bones, open_window):
     _, paths = bones
-    settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
-    win = MainWindow(ViewerOptions(meshes=paths, noise=NoiseSettings(0.5, "normal", 3),
-                                   methods="laplacian,taubin", size=(1200, 760)), settings=settings)
-    qtbot.addWidget(win)
-    with qtbot.waitSignal(win.all_finished, timeout=90000):
-        win.show()
+    win = open_window(meshes=paths, noise=NoiseSettings(0.5, "normal", 3),
+                      methods="laplacian,taubin", size=(1200, 760))
     st = win.state
     assert win.bones_dock.isVisible()
     assert [win.bone_list.item(i).text() for i in range(2)] == ["capitate", "lunate"]
@@ -119,19 +113,15 @@ def test_script_mode_writes_every_bone(tmp_path, bones):
     assert bad.returncode == 2 and bad.stderr.startswith("error:") and "{model}" in bad.stderr
 
 
-def test_file_menu_exports_a_grid_of_every_bone(qtbot, tmp_path, bones):
+def test_file_menu_exports_a_grid_of_every_bone(qtbot, tmp_path, bones, open_window):
     """File ▸ Export a grid of every bone: one PNG per bone, the bone not run yet is run first."""
     from PIL import Image
 
     from carpal_denoise.app.views import BACKGROUND
 
     _, paths = bones
-    settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
-    win = MainWindow(ViewerOptions(meshes=paths, noise=NoiseSettings(0.5, "normal", 3),
-                                   methods="laplacian", size=(900, 600)), settings=settings)
-    qtbot.addWidget(win)
-    with qtbot.waitSignal(win.all_finished, timeout=90000):
-        win.show()
+    win = open_window(meshes=paths, noise=NoiseSettings(0.5, "normal", 3),
+                      methods="laplacian", size=(900, 600))
     c = win.controller
     assert c.bone == 0 and 1 not in c._bones  # lunate has never been loaded
     assert win.export_bones_action.text().startswith("Export a grid of every")

@@ -3,22 +3,16 @@
 from __future__ import annotations
 
 import pytest
-from PySide6.QtCore import QSettings
 from PySide6.QtGui import QKeySequence
 
-from carpal_denoise.app.main_window import MainWindow, ViewerOptions
 from carpal_denoise.app.state import NoiseSettings
 
 pytestmark = pytest.mark.gui
 
 
-def test_edit_menu_undo_redo_reuses_results(qtbot, tmp_path, sphere_path):
-    settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
-    win = MainWindow(ViewerOptions(mesh=sphere_path, noise=NoiseSettings(0.5, "normal", 3),
-                                   methods="laplacian,taubin", size=(1000, 640)), settings=settings)
-    qtbot.addWidget(win)
-    with qtbot.waitSignal(win.all_finished, timeout=90000):
-        win.show()
+def test_edit_menu_undo_redo_reuses_results(qtbot, tmp_path, sphere_path, open_window):
+    win = open_window(mesh=sphere_path, noise=NoiseSettings(0.5, "normal", 3),
+                      methods="laplacian,taubin", size=(1000, 640))
     st = win.state
     first = st.results["taubin:default"]
     assert not win.undo_action.isEnabled()
@@ -59,7 +53,7 @@ def test_edit_menu_undo_redo_reuses_results(qtbot, tmp_path, sphere_path):
         shutil.copy(tmp_path / name, f"/tmp/{name}")
 
 
-def test_ctrl_z_and_ctrl_shift_z_as_key_presses(qtbot, tmp_path, sphere_path):
+def test_ctrl_z_and_ctrl_shift_z_as_key_presses(qtbot, tmp_path, sphere_path, open_window):
     """Real key events (not the actions): the shortcuts fire wherever the focus is.
 
     A window-context shortcut only fires in the active window; Xvfb has no window
@@ -69,12 +63,8 @@ def test_ctrl_z_and_ctrl_shift_z_as_key_presses(qtbot, tmp_path, sphere_path):
     from PySide6.QtTest import QTest
     from PySide6.QtWidgets import QApplication
 
-    settings = QSettings(str(tmp_path / "settings.ini"), QSettings.Format.IniFormat)
-    win = MainWindow(ViewerOptions(mesh=sphere_path, noise=NoiseSettings(0.5, "normal", 3),
-                                   methods="taubin", size=(1000, 640)), settings=settings)
-    qtbot.addWidget(win)
-    with qtbot.waitSignal(win.all_finished, timeout=90000):
-        win.show()
+    win = open_window(mesh=sphere_path, noise=NoiseSettings(0.5, "normal", 3),
+                      methods="taubin", size=(1000, 640))
     qtbot.waitExposed(win)
     win.activateWindow()
     qtbot.waitUntil(win.isActiveWindow, timeout=5000)

@@ -192,7 +192,14 @@ def test_session_and_tune_keep_working_with_seeds(qtbot, tmp_path, sphere_path):
     assert win2.table_model.text(r, 0) == "laplacian (2/2 draws)"
 
 
-def test_script_mode_bar_on_a_terminal_and_none_on_a_pipe(tmp_path, sphere_path):
+def test_script_mode_bar_on_a_terminal_and_none_on_a_pipe(tmp_path):
+    from conftest import icosphere
+
+    from carpal_denoise.mesh.io import write_mesh
+
+    # a sphere large enough that each seed's runs last several bar redraws (0.1 s apart):
+    # on a small one they end between two redraws and no frame names a seed
+    sphere_path = write_mesh(tmp_path / "sphere.ply", *icosphere(6))
     out = tmp_path / "m.csv"
     args = ["view", sphere_path, "--methods", "laplacian,ours:default", "--seeds", "2",
             "--metrics-csv", out, "--exit-after-export"]

@@ -326,7 +326,8 @@ def _cmd_figures(args) -> int:
         out.mkdir(exist_ok=True)
         bar.step("starting", 0.0)
         paths = make_figures(case, out, methods=specs, inset=inset, which=which, log=log,
-                             progress=bar.update)
+                             progress=bar.update,
+                             stage_progress=lambda fraction, label: bar.step(label, fraction))
     if not args.quiet:
         for name, path in paths.items():
             print(f"{name}: {path}")

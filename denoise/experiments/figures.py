@@ -410,6 +410,7 @@ def make_figures(
     laplacian: bool = True,
     log: Callable[[str], None] | None = None,
     progress: Callable[[float, str], None] | None = None,
+    stage_progress: Callable[[float, str], None] | None = None,
 ) -> dict[str, Path]:
     """Write every figure for one case into ``out_dir``.
 
@@ -436,6 +437,9 @@ def make_figures(
     progress : callable, optional
         ``progress(fraction, label)`` over the whole job (0..1): each step, and within a
         method run the method's own :class:`~carpal_denoise.registry.Progress`.
+    stage_progress : callable, optional
+        Called instead of ``progress`` at the start of each step (a figure or a method
+        run), so that a consumer can show every step even when it rate-limits the rest.
 
     Returns
     -------
@@ -466,7 +470,7 @@ def make_figures(
     done = [0]
 
     def stage(label: str) -> None:
-        tell(done[0] / total, label)
+        (stage_progress or tell)(done[0] / total, label)
         done[0] += 1
 
     if laplacian:

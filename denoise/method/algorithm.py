@@ -436,13 +436,20 @@ class OursSolver:
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
-        mean_edge = None  # of the input, for the rules tied to it (motion_tol, kernel_tol)
+        ftol = None  # CG's bound on the whole residual, from motion_tol
+        rebuild_at = None  # squared RMS move since the last kernel that triggers a new one
         if p["motion_tol"] is not None or p["kernel_tol"] is not None:
+            # both rules are in units of the mean edge length of the input
             mean_edge = float(g.edge_lengths_t(
                 np.ascontiguousarray(v.T), out=work.get("lengths", g.n_edges),
                 work=(work.get("gather_a", g.n_edges), work.get("gather_b", g.n_edges))).mean())
-        ftol = None  # CG's bound on the whole residual, from motion_tol (set at k = 0)
-        rebuild_at = None  # RMS move since the last kernel that triggers a new one
+            if p["motion_tol"] is not None:
+                # A = I + c L with L positive semidefinite, so |e| <= |r| for the error e
+                # of a solve: an RMS residual per vertex of tol * mean edge bounds the RMS
+                # vertex error
+                ftol = float(p["motion_tol"]) * mean_edge * np.sqrt(g.n)
+            if p["kernel_tol"] is not None:
+                rebuild_at = g.n * (float(p["kernel_tol"]) * mean_edge) ** 2
         u_built = None  # the estimate the last kernel was built from (kernel_tol)
         ops = None
         known_Au = None  # A u of the current operators, from the last solve's residual
@@ -457,19 +464,19 @@ class OursSolver:
             where = f"outer {k + 1}/{n_outer}"
             # kernel_rounds: past them every step keeps the last operators
             reuse = p["kernel_rounds"] is not None and k >= steps_per_round * int(p["kernel_rounds"])
-            if rebuild_at is not None and not reuse:
+            if u_built is not None and not reuse:
                 # RMS vertex move of u since the kernel was built from u_built
                 dK = np.subtract(u, u_built, out=work.get("dU", (g.n, 3)))
                 reuse = float(np.einsum("ij,ij->", dK, dK)) <= rebuild_at
             r0 = None
-            if reuse and known_Au is not None and ops.alpha == 0:
-                # same operators, b = rhs (alpha = 0) and A u known: no product
-                b = rhs_src
-                r0 = np.subtract(b, known_Au, out=work.get("Av", (g.n, 3)))
-            elif reuse:
-                # the operators of the last rebuild (kernel_every > 1): new b only
-                b, Av = _right_hand_side(ops.A, rhs_src, ops.alpha, ops.beta, work)
             if reuse:
+                # the operators of the last rebuild: a new right-hand side only
+                if known_Au is not None and ops.alpha == 0:
+                    # b = rhs (alpha = 0) and A u known from the last solve: no product
+                    b = rhs_src
+                    r0 = np.subtract(b, known_Au, out=work.get("Av", (g.n, 3)))
+                else:
+                    b, Av = _right_hand_side(ops.A, rhs_src, ops.alpha, ops.beta, work)
                 binfo = BalanceInfo(0, 0, ops.balance_info.residual, ops.balance_info.converged,
                                     ops.balance_info.zero_rows)
             else:
@@ -477,14 +484,7 @@ class OursSolver:
                     self._assemble_steps(g, u, rhs_src, x_prev, p, work), clock, k / n_outer,
                     where, run)
                 b = ops.b
-                if k == 0 and p["motion_tol"] is not None:
-                    # A = I + c L with L positive semidefinite, so |e| <= |r| for the error
-                    # e of a solve: an RMS residual per vertex of tol * mean edge (of the
-                    # input, the edge lengths of u^(0) = v) bounds the RMS vertex error
-                    ftol = float(p["motion_tol"]) * mean_edge * np.sqrt(g.n)
                 if p["kernel_tol"] is not None:
-                    if k == 0:
-                        rebuild_at = g.n * (float(p["kernel_tol"]) * mean_edge) ** 2
                     u_built = work.get("u_built", (g.n, 3))
                     np.copyto(u_built, u)
                 # warm start of the next balancing (ops.x is a work buffer)

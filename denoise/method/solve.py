@@ -431,30 +431,31 @@ def cg_block_steps(
             if yield_every and it % yield_every == 0 and not done:
                 yield it
         rr_cols = cols.dots(R, R)
-    while unconverged(rr_cols) and it < maxiter and ftol is None:
-        it += 1
-        Q.fill(0.0)
-        add_product(A, P, Q)
-        pq = float(weight @ cols.dots(P, Q))
-        if not pq > 0:  # breakdown: A not positive definite on these directions
-            break
-        a = rr / pq
-        daxpy(p, x, a=a)
-        daxpy(Q.reshape(-1), r, a=-a)
-        rr_cols = cols.dots(R, R)
-        rr_new = float(weight @ rr_cols)
-        dscal(rr_new / rr, p)
-        daxpy(r, p)
-        rr = rr_new
-        if callback is not None:
-            callback(X)
-        if yield_every and it % yield_every == 0 and unconverged(rr_cols):
-            yield it
+    else:
+        while unconverged(rr_cols) and it < maxiter:
+            it += 1
+            Q.fill(0.0)
+            add_product(A, P, Q)
+            pq = float(weight @ cols.dots(P, Q))
+            if not pq > 0:  # breakdown: A not positive definite on these directions
+                break
+            a = rr / pq
+            daxpy(p, x, a=a)
+            daxpy(Q.reshape(-1), r, a=-a)
+            rr_cols = cols.dots(R, R)
+            rr_new = float(weight @ rr_cols)
+            dscal(rr_new / rr, p)
+            daxpy(r, p)
+            rr = rr_new
+            if callback is not None:
+                callback(X)
+            if yield_every and it % yield_every == 0 and unconverged(rr_cols):
+                yield it
+        done = not unconverged(rr_cols)
     if true_residual:
         res = add_product(A, X, np.negative(B, out=Q))  # A X - B
         rnorm = np.sqrt(cols.dots(res, res))
     else:
         rnorm = np.sqrt(rr_cols)
     rel = np.divide(rnorm, bnorm, out=rnorm.copy(), where=bnorm > 0)
-    converged = done if ftol is not None else not unconverged(rr_cols)
-    return X, CGInfo(it, rel, converged)
+    return X, CGInfo(it, rel, done)

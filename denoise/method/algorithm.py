@@ -203,6 +203,7 @@ PRESETS: dict[str, dict] = {
         "kernel_rounds": 3,
         "exact_rows": True,
         "sinkhorn_tol": 0.1,
+        "balancing": "sinkhorn",  # to 0.1 from a warm start: 2-3 sweeps, fewer products than Knight-Ruiz
         "warm_start": True,
         "center": True,
         # meshes with creases (read on the noisy input): the face-normal scheme,
@@ -667,7 +668,8 @@ class OursSolver:
         # s in the first E entries of the fill buffer of K
         s_ext = work.get("s_ext", E + 1)
         s = edge_similarity(g, U, h, lengths=lengths, kernel=p["kernel"],
-                            normal_sigma=float(p["normal_sigma"]), out=s_ext[:E])
+                            normal_sigma=float(p["normal_sigma"]), out=s_ext[:E], Ut=ut,
+                            work=(work.get("gather_a", E), work.get("gather_b", E)))
         # weighted degree without the diagonal, d_i = sum_{j~i} s_ij, as the product of
         # S (K with a zero diagonal) with ones; then the diagonal is set: K 1 = d + kd
         K = g.matrix(g.fill_into(s_ext, 0.0, work.get("K_data", nnz)))
@@ -684,12 +686,16 @@ class OursSolver:
         yield "balanced"
         # rows of K without any weight: those vertices stay in place
         dead = np.less_equal(x, 0, out=work.get("dead", n, bool))
-        pos = np.greater(d, 0, out=work.get("pos", n, bool))
-        any_pos = bool(pos.any())
-        dmin = float(d.min(where=pos, initial=np.inf)) if any_pos else 0.0
-        dmax = float(d.max(where=pos, initial=-np.inf)) if any_pos else 0.0
-        alpha = p["alpha"] if p["alpha"] is not None else (1.0 / dmin if dmin > 0 else 0.0)
-        beta = p["beta"] if p["beta"] is not None else (1.0 / dmax if dmax > 0 else 0.0)
+        alpha, beta = p["alpha"], p["beta"]
+        if alpha is None or beta is None:  # from the weighted degree (paper)
+            pos = np.greater(d, 0, out=work.get("pos", n, bool))
+            any_pos = bool(pos.any())
+            dmin = float(d.min(where=pos, initial=np.inf)) if any_pos else 0.0
+            dmax = float(d.max(where=pos, initial=-np.inf)) if any_pos else 0.0
+            if alpha is None:
+                alpha = 1.0 / dmin if dmin > 0 else 0.0
+            if beta is None:
+                beta = 1.0 / dmax if dmax > 0 else 0.0
         alpha, beta = float(alpha), float(beta)
         # W = X K X on the cached pattern: per-edge values x_i s_ij x_j, two gathers
         # (gathers with mode="clip": the indices are valid, and "raise" buffers the output)
@@ -823,3 +829,4 @@ OURS = Method(
     reference="Salim & Ben Hamza, Fast Feature-Preserving Approach to Carpal Bone "
     "Surface Denoising",
 )
+

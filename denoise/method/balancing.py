@@ -329,19 +329,38 @@ def sinkhorn_knopp(
     return _drive(_sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum))
 
 
-def _sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum):
-    """The body of :func:`sinkhorn_knopp`; yields ``None`` after every sweep."""
-    x, live, zero_rows = _setup(K, x0, rowsum)
-    Kx = np.asarray(K @ x).reshape(-1)
-    matvecs = 1 if rowsum is not None else 2
-    v, _, res = _resid(x, Kx, live)
+def _sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum, work=None):
+    """The body of :func:`sinkhorn_knopp`; yields ``None`` after every sweep.
+
+    With ``work`` every ``n``-vector is a buffer of it and the returned ``x`` is its
+    buffer ``kr_x`` (overwritten by the next balancing with the same workspace).
+    """
+    x, live, zero_rows = _setup(K, x0, rowsum, work)
+    n = len(x)
+    dead = np.flatnonzero(~live) if zero_rows else np.zeros(0, np.intp)
+    Kx, v, r, root = (_buffer(work, f"kr_{name}", n) for name in ("kx", "v", "rk", "tmp"))
+    flat = _buffer(work, "kr_mask", n, bool)  # rows with x (K x) = 0: x = 0 there
+
+    def product():
+        # v = x (K x) and r = 1 - v on the live rows
+        Kx.fill(0.0)
+        add_product(K, x, Kx)
+        np.multiply(x, Kx, out=v)
+        return _residual_of(v, r, dead)
+
+    res = product()
+    matvecs = 2 if rowsum is None else 1
     it = 0
     while res > tol and it < maxiter:
         it += 1
-        x = np.divide(x, np.sqrt(v), out=np.zeros_like(x), where=live & (v > 0))
-        Kx = np.asarray(K @ x).reshape(-1)
+        # x <- x / sqrt(x (K x)); 0 on the rows where that is 0 (dead rows have x = 0)
+        np.less_equal(v, 0.0, out=flat)
+        np.sqrt(v, out=root)
+        np.copyto(root, 1.0, where=flat)
+        np.divide(x, root, out=x)
+        np.copyto(x, 0.0, where=flat)
+        res = product()
         matvecs += 1
-        v, _, res = _resid(x, Kx, live)
         if callback is not None:
             callback(x, res)
         yield
@@ -378,7 +397,7 @@ def balance_steps(
     x0, tol, maxiter, rowsum
         As for :func:`knight_ruiz` and :func:`sinkhorn_knopp`.
     work : Workspace, optional
-        Knight--Ruiz takes its vectors from these buffers; the returned ``x`` is then a
+        Both solvers take their vectors from these buffers; the returned ``x`` is then a
         buffer of ``work`` (copy it to keep it past the next balancing).
 
     Returns
@@ -392,4 +411,4 @@ def balance_steps(
         raise ValueError(f"balancing method must be one of {', '.join(BALANCERS)}, got {method!r}")
     if method == "knight-ruiz":
         return (yield from _knight_ruiz_steps(K, x0, tol, maxiter, None, 0.1, 3.0, rowsum, work))
-    return (yield from _sinkhorn_steps(K, x0, tol, maxiter, None, rowsum))
+    return (yield from _sinkhorn_steps(K, x0, tol, maxiter, None, rowsum, work))

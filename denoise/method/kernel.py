@@ -243,7 +243,8 @@ class KernelGraph:
         return self.edge_lengths_t(np.ascontiguousarray(np.asarray(U, dtype=np.float64).T))
 
     def edge_lengths_t(self, Ut: np.ndarray, out: np.ndarray | None = None,
-                       work: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                       work: tuple[np.ndarray, np.ndarray] | None = None, *,
+                       squared: bool = False) -> np.ndarray:
         """Edge lengths ``(E,)`` from coordinate-major coordinates ``Ut``, shape ``(3, n)``.
 
         One 1-D gather per coordinate and edge end (faster than gathering rows of an
@@ -256,6 +257,8 @@ class KernelGraph:
             Float64 array that receives the lengths (returned).
         work : tuple of two numpy.ndarray, shape (E,), optional
             Float64 scratch arrays for the gathers (overwritten).
+        squared : bool
+            Return the squared lengths (no square root).
         """
         if len(Ut) == 0:
             return np.zeros(0)
@@ -270,7 +273,7 @@ class KernelGraph:
             else:
                 a *= a
                 acc += a
-        return np.sqrt(acc, out=acc)
+        return acc if squared else np.sqrt(acc, out=acc)
 
     def vertex_mad(self, lengths: np.ndarray, work=None) -> np.ndarray:
         """Per-vertex MAD of the 1-ring edge lengths ``(n,)`` (Eq. 17, METHOD.md).
@@ -534,6 +537,8 @@ def edge_similarity(
     kernel: str = "position",
     normal_sigma: float = 0.5,
     out: np.ndarray | None = None,
+    Ut: np.ndarray | None = None,
+    work: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> np.ndarray:
     """Gaussian similarity ``s_e`` of every edge (Eq. 10), symmetric by construction.
 
@@ -554,6 +559,11 @@ def edge_similarity(
         Width of the normal term.
     out : numpy.ndarray, shape (E,), optional
         Float64 array that receives the values (returned); may be ``lengths``.
+    Ut : numpy.ndarray, shape (3, n), optional
+        ``U`` coordinate-major (C-contiguous), if the caller has it.
+    work : tuple of two numpy.ndarray, shape (E,), optional
+        Float64 scratch arrays for the gathers of the normal term (overwritten; neither
+        may be ``out`` or ``lengths``).
 
     Returns
     -------
@@ -578,12 +588,17 @@ def edge_similarity(
             np.equal(lengths, 0, out=s, casting="unsafe")
         if kernel == "position":
             return s
-    Nt = graph.vertex_normals_t(np.ascontiguousarray(np.asarray(U, dtype=np.float64).T))
-    q = graph.edge_lengths_t(Nt)  # |n_i - n_j| per edge
-    q *= q
-    q *= -0.5 / normal_sigma**2
+    if Ut is None:
+        Ut = np.ascontiguousarray(np.asarray(U, dtype=np.float64).T)
+    Nt = graph.vertex_normals_t(Ut)
     if kernel == "normal":
-        s = np.empty(graph.n_edges) if out is None else out
-        return np.exp(q, out=s)
-    s *= np.exp(q, out=q)
+        q = np.empty(graph.n_edges) if out is None else out
+    else:
+        q = np.empty(graph.n_edges)
+    graph.edge_lengths_t(Nt, out=q, work=work, squared=True)  # |n_i - n_j|^2 per edge
+    q *= -0.5 / normal_sigma**2
+    np.exp(q, out=q)
+    if kernel == "normal":
+        return q
+    s *= q
     return s

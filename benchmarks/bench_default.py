@@ -60,17 +60,23 @@ PREVIOUS_OVERRIDES = {"motion_tol": 0.01, "kernel_tol": 0.3, "sinkhorn_tol": 1e-
                       "kernel": "position-normal", "kernel_rounds": None, "exact_rows": False}
 
 
+#: ``default`` as the second round left it (commit 2785265): Knight--Ruiz balancing.
+SECOND_OVERRIDES = {"balancing": "knight-ruiz"}
+
+
 def _settings():
     return [("paper", "paper", {}), ("before", "default", {**PREVIOUS_OVERRIDES, **BEFORE_OVERRIDES}),
-            ("previous", "default", PREVIOUS_OVERRIDES), ("default", "default", {})]
+            ("round 1", "default", PREVIOUS_OVERRIDES), ("round 2", "default", SECOND_OVERRIDES),
+            ("default", "default", {})]
 
 
 def child(path: str, repeats: int, level: float) -> dict:
     from carpal_denoise import Topology, add_noise, compute_metrics, get_method
     from carpal_denoise.mesh.io import read_mesh
-    from carpal_denoise.runtime import limit_blas_threads
+    from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads
 
     limit_blas_threads()
+    keep_freed_memory()  # as the CLI and the viewer do
     V, F = read_mesh(path)
     N = add_noise(V, F, level, model="normal", seed=0)
     topo = Topology(F, len(V))
@@ -130,7 +136,7 @@ def quality() -> None:
     print("| setting | Eo@0.5 | Eo@0.7 | " + " | ".join(f"{b} 0.5 / 0.7" for b in BONES)
           + " | CPU s, 24 runs |")
     print("|---" * (4 + len(BONES)) + "|")
-    for name in ("before", "previous", "default"):
+    for name, _, _ in _settings()[1:]:
         per_bone = " | ".join(f"{statistics.fmean(eo[(name, 0.5, b)]):.3f} / "
                               f"{statistics.fmean(eo[(name, 0.7, b)]):.3f}" for b in BONES)
         print(f"| {name} | {statistics.fmean(eo[(name, 0.5)]):.4f} | "

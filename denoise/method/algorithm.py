@@ -387,8 +387,9 @@ class OursSolver:
         ``sinkhorn_tol`` on the same kernel, so one product confirms it and the run is
         bit-identical to a cold one.
 
-        Intermediate estimates: at the end of an outer iteration (not the last), at
-        most every :attr:`estimate_seconds`, the Progress carries ``estimate``, the
+        Intermediate estimates: at most every :attr:`estimate_seconds`, a Progress at
+        the end of an outer iteration (not the last) or inside one (the estimate the
+        kernel is being built from, or the CG iterate) carries ``estimate``, the
         current vertices as a new ``(n, 3)`` array in mesh order -- unless
         :func:`~carpal_denoise.registry.estimates_wanted` says no one can see it.
         """
@@ -405,8 +406,8 @@ class OursSolver:
         if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:
             yield Progress(1.0, "no edges: nothing to do", 0)
             return out, {"iterations": 0, "records": records}
-        clock = [time.perf_counter()]  # time of the last yield, shared with _throttle
-        shown = clock[0]  # time of the last estimate yielded
+        # times of the last yield and of the last estimate yielded, shared with _throttle
+        clock = [time.perf_counter()] * 2
         # this run owns the work buffers now; an older generator of this solver that is
         # resumed later stops with an error (_throttle) instead of sharing them
         run = self._run = object()
@@ -425,6 +426,12 @@ class OursSolver:
         if shift is not None:
             v = np.subtract(v, shift, out=work.get("v", (g.n, 3)))
         u = v  # CG writes u^(k+1) into the buffer that does not hold u^(k)
+
+        def estimate_of(cur):
+            # a new array in mesh order from the system's rows
+            out = V.copy()
+            out[g.active] = cur if shift is None else cur + shift
+            return out
         x_prev = None
         # warm start (warm_start=True): the first kernel depends only on the input and
         # these parameters; when both equal the last run's, its first scaling is valid
@@ -434,6 +441,7 @@ class OursSolver:
         digest = hashlib.blake2b(v.data, digest_size=16).digest() if p["warm_start"] else None
         if last is not None and last[0] == first_key and last[1] == digest:
             x_prev = last[2]
+        yield from self._throttle(_pause(), clock, 0.0, "setup", run)
         steps_per_round = int(p["outer_iterations"])
         n_outer = steps_per_round * (1 + int(p["feedback_rounds"]))
         data = v
@@ -451,6 +459,7 @@ class OursSolver:
                 ftol = float(p["motion_tol"]) * mean_edge * np.sqrt(g.n)
             if p["kernel_tol"] is not None:
                 rebuild_at = g.n * (float(p["kernel_tol"]) * mean_edge) ** 2
+        yield from self._throttle(_pause(), clock, 0.0, "setup", run)
         u_built = None  # the estimate the last kernel was built from (kernel_tol)
         ops = None
         known_Au = None  # A u of the current operators, from the last solve's residual
@@ -483,7 +492,7 @@ class OursSolver:
             else:
                 ops, Av = yield from self._throttle(
                     self._assemble_steps(g, u, rhs_src, x_prev, p, work), clock, k / n_outer,
-                    where, run)
+                    where, run, current=lambda: estimate_of(u))
                 b = ops.b
                 if p["kernel_tol"] is not None:
                     u_built = work.get("u_built", (g.n, 3))
@@ -503,8 +512,11 @@ class OursSolver:
                                    rtol=float(p["cg_tol"]), ftol=ftol, maxiter=int(p["cg_maxiter"]),
                                    yield_every=1, work=work, x_name=f"u{k % 2}",
                                    true_residual=p["motion_tol"] is None)
+            # the CG iterate in its buffer is the estimate inside the solve
+            iterate = work.get(f"u{k % 2}", (g.n, 3))
             u_new, cinfo = yield from self._throttle(solve, clock, (k + 0.5) / n_outer,
-                                                     f"{where}: CG it", run)
+                                                     f"{where}: CG it", run,
+                                                     current=lambda: estimate_of(iterate))
             # motion_tol: CG left its recursive residual b - A u_new in r0, so A u_new is
             # known for the next step on the same operators (rounding aside)
             known_Au = None
@@ -535,10 +547,9 @@ class OursSolver:
             records.append(rec)
             now = clock[0] = time.perf_counter()
             estimate = None
-            if k + 1 < n_outer and now - shown >= self.estimate_seconds and estimates_wanted():
-                shown = now
-                estimate = V.copy()
-                estimate[g.active] = u if shift is None else u + shift
+            if k + 1 < n_outer and now - clock[1] >= self.estimate_seconds and estimates_wanted():
+                clock[1] = now
+                estimate = estimate_of(u)
             yield Progress((k + 1) / n_outer,
                            f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
                            f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1, estimate)
@@ -582,11 +593,14 @@ class OursSolver:
         ops, _ = drain(self._assemble_steps(self.graph, U, V, x0, p))
         return ops
 
-    def _throttle(self, gen, clock, fraction, where, run=None):
+    def _throttle(self, gen, clock, fraction, where, run=None, current=None):
         """Run the generator ``gen``; pass on a Progress only when :attr:`yield_seconds`
         have passed since the last yield (``clock[0]``).  Returns ``gen``'s value.
 
         ``run`` is the token of the calling run (:meth:`_check_owner` after each yield).
+        ``current()`` gives the current estimate (a new array in mesh order): it goes
+        with a Progress once :attr:`estimate_seconds` have passed since the last one
+        (``clock[1]``), if :func:`~carpal_denoise.registry.estimates_wanted`.
         """
         while True:
             try:
@@ -599,7 +613,12 @@ class OursSolver:
                 msg = where if label is None else f"{where}: {label}"
                 if isinstance(label, int):
                     msg = f"{where} {label}"
-                yield Progress(fraction, msg, None)
+                estimate = None
+                if (current is not None and now - clock[1] >= self.estimate_seconds
+                        and estimates_wanted()):
+                    clock[1] = now
+                    estimate = current()
+                yield Progress(fraction, msg, None, estimate)
                 self._check_owner(run)
 
     def _check_owner(self, run) -> None:
@@ -662,14 +681,19 @@ class OursSolver:
                 h = bandwidth(g, lengths, p["bandwidth_rule"], work)
             h *= float(p["bandwidth_scale"])
             yield "bandwidth"
+        normals_t = None
         if p["kernel"] in ("position-normal", "normal"):
             for _ in g.prepare_normals():  # first use only
                 yield "normals"
+            normals_t = yield from g.vertex_normals_t_steps(ut)
+            yield "normals"
         # s in the first E entries of the fill buffer of K
         s_ext = work.get("s_ext", E + 1)
         s = edge_similarity(g, U, h, lengths=lengths, kernel=p["kernel"],
                             normal_sigma=float(p["normal_sigma"]), out=s_ext[:E], Ut=ut,
-                            work=(work.get("gather_a", E), work.get("gather_b", E)))
+                            work=(work.get("gather_a", E), work.get("gather_b", E)),
+                            normals_t=normals_t)
+        yield "similarity"
         # weighted degree without the diagonal, d_i = sum_{j~i} s_ij, as the product of
         # S (K with a zero diagonal) with ones; then the diagonal is set: K 1 = d + kd
         K = g.matrix(g.fill_into(s_ext, 0.0, work.get("K_data", nnz)))
@@ -735,6 +759,11 @@ class OursSolver:
     def run(self, V, **params) -> tuple[np.ndarray, dict]:
         """Run all outer iterations; return ``(U, info)`` (see :meth:`steps`)."""
         return drain(self.steps(V, **params))
+
+
+def _pause():
+    """A generator that yields once: a point where :meth:`OursSolver._throttle` may yield."""
+    yield None
 
 
 def _right_hand_side(A, V, alpha: float, beta: float, work: Workspace):

@@ -337,6 +337,17 @@ class KernelGraph:
         in row numbering with a vertex-face incidence matrix (built on first use), so
         every step is a 1-D gather, a 1-D product or a sparse product.
         """
+        gen = self.vertex_normals_t_steps(Ut)
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+
+    def vertex_normals_t_steps(self, Ut: np.ndarray):
+        """:meth:`vertex_normals_t` as a generator that yields a label between its phases
+        (gathers of each coordinate, cross products, sums at the corners) and returns
+        the normals."""
         f0, f1, f2, incidence = self._faces
         m = len(f0)
         a, b, t = np.empty((3, m)), np.empty((3, m)), np.empty(m)
@@ -344,14 +355,21 @@ class KernelGraph:
             np.take(row, f0, out=t, mode="clip")
             np.subtract(np.take(row, f1, out=a[c], mode="clip"), t, out=a[c])
             np.subtract(np.take(row, f2, out=b[c], mode="clip"), t, out=b[c])
-        cross = np.empty((m, 3))  # face rows: one 3-column product sums them at the corners
+            yield "normals: gathers"
+        # coordinate-major cross products; every coordinate is summed at the corners by
+        # its own 1-D product (the same sums in the same order as one 3-column product)
+        cross = np.empty((3, m))
         for c in range(3):
             i, j = (c + 1) % 3, (c + 2) % 3
-            np.multiply(a[i], b[j], out=cross[:, c])
-            cross[:, c] -= np.multiply(a[j], b[i], out=t)
-        rows = np.zeros((self.n, 3))
-        add_product(incidence, cross, rows)
-        N = np.ascontiguousarray(rows.T)
+            np.multiply(a[i], b[j], out=cross[c])
+            cross[c] -= np.multiply(a[j], b[i], out=t)
+        del a, b
+        yield "normals: cross products"
+        N = np.zeros((3, self.n))
+        for c in range(3):
+            add_product(incidence, cross[c], N[c])
+        del cross
+        yield "normals: corner sums"
         norm = np.sqrt(np.einsum("ij,ij->j", N, N))
         np.divide(N, norm, out=N, where=norm > 0)
         N[:, norm == 0] = 0.0
@@ -539,6 +557,7 @@ def edge_similarity(
     out: np.ndarray | None = None,
     Ut: np.ndarray | None = None,
     work: tuple[np.ndarray, np.ndarray] | None = None,
+    normals_t: np.ndarray | None = None,
 ) -> np.ndarray:
     """Gaussian similarity ``s_e`` of every edge (Eq. 10), symmetric by construction.
 
@@ -564,6 +583,8 @@ def edge_similarity(
     work : tuple of two numpy.ndarray, shape (E,), optional
         Float64 scratch arrays for the gathers of the normal term (overwritten; neither
         may be ``out`` or ``lengths``).
+    normals_t : numpy.ndarray, shape (3, n), optional
+        The vertex normals of ``U`` (:meth:`KernelGraph.vertex_normals_t`), if computed.
 
     Returns
     -------
@@ -588,9 +609,12 @@ def edge_similarity(
             np.equal(lengths, 0, out=s, casting="unsafe")
         if kernel == "position":
             return s
-    if Ut is None:
-        Ut = np.ascontiguousarray(np.asarray(U, dtype=np.float64).T)
-    Nt = graph.vertex_normals_t(Ut)
+    if normals_t is not None:
+        Nt = normals_t
+    else:
+        if Ut is None:
+            Ut = np.ascontiguousarray(np.asarray(U, dtype=np.float64).T)
+        Nt = graph.vertex_normals_t(Ut)
     if kernel == "normal":
         q = np.empty(graph.n_edges) if out is None else out
     else:

@@ -317,7 +317,8 @@ def cg_block_steps(
         ``callback(X)`` after every iteration with the ``(n, k)`` iterate itself (do
         not keep or modify it).
     yield_every : int
-        Yield the iteration count after every ``yield_every`` iterations (0: never),
+        Yield 0 once set up, then the iteration count after every ``yield_every``
+        iterations (0: never yield),
         so that a caller can stop a long solve between two of them.
     work : Workspace, optional
         Take the iterate, residual, direction and product blocks from these buffers
@@ -401,6 +402,9 @@ def cg_block_steps(
     x, r, p = X.reshape(-1), R.reshape(-1), P.reshape(-1)
     Q = _buffer(work, "cg_q", (n, k))  # A P, one buffer for every iteration
     it = 0
+    if yield_every:
+        yield 0  # the set-up (a product and passes over the blocks) is done
+
     def unconverged(rr_cols):
         return bool(np.any(np.sqrt(rr_cols) > bound)) and not rr_cols.sum() <= ftol2
 

@@ -497,7 +497,8 @@ def test_cg_block_steps_known_residual_and_yields():
             except StopIteration as stop:
                 out[key] = stop.value
                 break
-        assert ticks == list(range(2, out[key][1].iterations, 2))[: len(ticks)] and ticks
+        # 0 after the set-up, then every second iteration
+        assert ticks == [0, *range(2, out[key][1].iterations, 2)][: len(ticks)] and len(ticks) > 1
     np.testing.assert_array_equal(out["computed"][0], out["given"][0])
     np.testing.assert_allclose(out["given"][0], np.linalg.solve(A.toarray(), Bt.T), rtol=1e-7)
     assert np.array_equal(R0, Bt - np.stack([A @ x for x in X0]))  # R0 not modified

@@ -163,7 +163,7 @@ def test_progress_carries_intermediate_estimates(monkeypatch):
         except StopIteration as stop:
             res = stop.value
             break
-        if p.estimate is not None:
+        if p.estimate is not None and p.iteration is not None:
             estimates[p.iteration] = p.estimate
     assert sorted(estimates) == [1, 2]  # not after the last iteration: the result follows
     for k, U in estimates.items():
@@ -172,6 +172,37 @@ def test_progress_carries_intermediate_estimates(monkeypatch):
     # the default draws every 0.1 s at most: a short run on a tiny mesh gives none
     monkeypatch.setattr(OursSolver, "estimate_seconds", 1e9)
     assert all(p.estimate is None for p in _progress(m, N, F))
+
+
+def test_estimates_come_from_inside_an_outer_iteration_too(monkeypatch):
+    # every yield inside the work (kernel build, balancing, CG iterations) may carry the
+    # current iterate: on a large mesh an outer iteration outlasts estimate_seconds
+    _, N, F = noisy_sphere(sub=3)
+    monkeypatch.setattr(OursSolver, "estimate_seconds", 0.0)
+    monkeypatch.setattr(OursSolver, "yield_seconds", 0.0)
+    m = get_method("ours")
+    inner, ends = [], []
+    gen = m.steps(N, F, preset="default", scheme="vertices")
+    while True:
+        try:
+            p = next(gen)
+        except StopIteration as stop:
+            res = stop.value
+            break
+        if p.estimate is not None:
+            (ends if p.iteration is not None else inner).append((p.message, p.estimate, p.estimate.copy()))
+    assert any("CG it" in msg for msg, _, _ in inner)
+    assert any("CG it" not in msg for msg, _, _ in inner)  # kernel build and balancing
+    for _, U, kept in inner + ends:
+        assert U.shape == N.shape
+        np.testing.assert_array_equal(U, kept)  # a new array: later work left it alone
+        assert not np.shares_memory(U, res.U)
+    # the CG iterates lie between the ends of the outer iterations: new surfaces
+    end_surfaces = [U for _, U, _ in ends] + [N, res.U]
+    cg = [U for msg, U, _ in inner if "CG it" in msg]
+    assert any(min(np.abs(U - E).max() for E in end_surfaces) > 0 for U in cg)
+    # the same result as without estimates
+    np.testing.assert_array_equal(res.U, m.run(N, F, preset="default", scheme="vertices").U)
 
 
 def _progress(m, N, F):
@@ -238,7 +269,8 @@ def test_estimates_only_where_someone_can_see_them(monkeypatch):
     shown = []
     ours.run(N, F, preset="default", scheme="vertices", callback=shown.append)
     steps = DEFAULT["outer_iterations"] * (1 + DEFAULT["feedback_rounds"])
-    assert sum(p.estimate is not None for p in shown) == steps - 1  # every outer iteration but the last
+    ends = [p for p in shown if p.iteration is not None]  # the ends of outer iterations
+    assert sum(p.estimate is not None for p in ends) == steps - 1  # every one but the last
     monkeypatch.setattr(algorithm, "estimates_wanted", lambda: False)
     gen = ours.steps(N, F, preset="default", scheme="vertices")
     assert all(p.estimate is None for p in gen)

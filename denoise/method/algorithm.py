@@ -35,6 +35,7 @@ precomputation (graph, CSR pattern) across calls, or the registry::
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import threading
 import time
@@ -492,7 +493,7 @@ class OursSolver:
             else:
                 ops, Av = yield from self._throttle(
                     self._assemble_steps(g, u, rhs_src, x_prev, p, work), clock, k / n_outer,
-                    where, run, current=lambda: estimate_of(u))
+                    where, run, current=functools.partial(estimate_of, u))
                 b = ops.b
                 if p["kernel_tol"] is not None:
                     u_built = work.get("u_built", (g.n, 3))
@@ -516,7 +517,7 @@ class OursSolver:
             iterate = work.get(f"u{k % 2}", (g.n, 3))
             u_new, cinfo = yield from self._throttle(solve, clock, (k + 0.5) / n_outer,
                                                      f"{where}: CG it", run,
-                                                     current=lambda: estimate_of(iterate))
+                                                     current=functools.partial(estimate_of, iterate))
             # motion_tol: CG left its recursive residual b - A u_new in r0, so A u_new is
             # known for the next step on the same operators (rounding aside)
             known_Au = None

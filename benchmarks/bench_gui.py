@@ -3,9 +3,14 @@
 1. Launch to first frame: wall time from starting ``python -m carpal_denoise.app`` (default bone)
    to the first drawn frame with the mesh, over several launches.
 2. Slider change -> redrawn ``ours`` view: time from moving one of ``ours``'s sliders
-   to the end of the render that shows the new result, on a mesh of about 15k vertices
-   (the default bone), with only ``ours`` enabled.  The method's own seconds are
-   reported beside it, so GUI overhead and solver time can be told apart.
+   (``REDRAW_PARAM``: one that changes the preset's result) to the end of the render
+   that shows the new result, and to the moment that frame is on screen (Qt composed
+   the window and swapped its buffers: ``frameSwapped``), on a mesh of about 15k
+   vertices (the default bone), with only ``ours`` enabled.  The method's own seconds
+   are reported beside it, and the time of each stage (``STAGES``: queue, method,
+   preview errors, hand-off to the GUI thread, mesh update, colouring, render,
+   present; the CSV metrics after the preview), so GUI overhead and solver time can
+   be told apart.
 
 3. Cancel latency (``--cancel``): for every registered method on the default bone, the
    time from *Cancel* to the worker's ``finished`` signal, cancelling at a quarter, a
@@ -35,6 +40,8 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 LAUNCH_TARGET_S = 3.0
@@ -213,8 +220,95 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
             "settle_ms": settle, "proxy_faces": proxy_faces}
 
 
-def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
-    """Milliseconds: slider -> redrawn ``ours`` view, the method's own time, slider -> table row."""
+#: The slider ``bench_redraw`` moves, per preset: one that changes that preset's result
+#: (``default`` uses the normal kernel, h = inf, so ``bandwidth_scale`` changes nothing there).
+REDRAW_PARAM = {"default": "normal_sigma", "paper": "bandwidth_scale"}
+#: Stages of a redraw, in order: name and the mark that ends it (see ``_install_marks``).
+STAGES = (("queue", "job_start"), ("method", "method_done"), ("preview", "draft_out"),
+          ("hand-off", "gui_in"), ("update", "updated"), ("recolour", "recoloured"),
+          ("render", "drawn"), ("present", "swapped"))
+
+
+def _install_marks(win, key: str, marks: dict) -> None:
+    """Record ``time.perf_counter()`` at each stage of a run of slot ``key`` into ``marks``.
+
+    Wraps the controller's job function (worker side: job start, method done, the
+    drawable preview yielded, the metrics done) and the window's drawing of a
+    finished run (GUI side: hand-off, vertex/array update, colouring, render).
+    """
+    from carpal_denoise.app import controller as ctl
+    from carpal_denoise.app import jobs
+    from carpal_denoise.app.state import SlotResult
+
+    job, preview, measure = jobs.slot_job, jobs.preview, jobs.measure
+
+    def marked_job(k, *args):
+        gen = job(k, *args)
+        if k != key:
+            return (yield from gen)
+        marks["job_start"] = time.perf_counter()
+        value = None
+        try:
+            while True:
+                item = gen.send(value)
+                if isinstance(item, SlotResult):
+                    marks["draft_out"] = time.perf_counter()
+                value = yield item
+        except StopIteration as stop:
+            marks["metrics_done"] = time.perf_counter()
+            return stop.value
+
+    def marked_preview(*args):
+        marks.setdefault("method_done", time.perf_counter())
+        return preview(*args)
+
+    def marked_measure(*args):
+        marks["metrics_start"] = time.perf_counter()
+        return measure(*args)
+
+    ctl.slot_job, jobs.preview, jobs.measure = marked_job, marked_preview, marked_measure
+    drawn, update, recolor, render = win._slot_drawn, win.grid.update_view, win._recolor, win.grid.render
+    state = {"in": False}
+
+    def slot_drawn(k, res):
+        if k == key:
+            marks["gui_in"] = time.perf_counter()
+            state["in"] = True
+        try:
+            return drawn(k, res)
+        finally:
+            state["in"] = False
+
+    def marked_update(k, **kw):
+        out = update(k, **kw)
+        if state["in"] and k == key:
+            marks["updated"] = time.perf_counter()
+        return out
+
+    def marked_recolor(*a, **kw):
+        out = recolor(*a, **kw)
+        if state["in"]:
+            marks["recoloured"] = time.perf_counter()
+        return out
+
+    def marked_render(keys=None):
+        if state["in"]:
+            marks["render_views"] = len(keys) if keys is not None else len(win.grid.keys)
+        return render(keys)
+
+    win._slot_drawn, win.grid.update_view, win._recolor = slot_drawn, marked_update, marked_recolor
+    win.grid.render = marked_render
+
+
+def bench_redraw(n: int, mesh: str | None, preset: str = "default", param: str | None = None):
+    """Slider -> redrawn ``ours`` view, by stage; the method's own time; slider -> table row.
+
+    Returns a dict of lists of milliseconds (``total``, ``method_row`` (the result's
+    ``seconds``), ``row``, one list per stage of :data:`STAGES`, ``metrics`` (worker
+    time of the CSV row, after the preview)), the name of the parameter moved, the
+    vertex count, and ``moved`` (the largest vertex change between consecutive results:
+    the slider must change the result).
+    """
     from PySide6.QtCore import QSettings
     from PySide6.QtWidgets import QApplication
 
@@ -231,28 +325,50 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default"):
     panel = win.method_panels[key]
     spec = panel.slot.spec
     names = [p.name for p in spec.params if p.kind == "float" and not p.optional]
-    name = "bandwidth_scale" if "bandwidth_scale" in names else names[0]
+    name = param or REDRAW_PARAM.get(preset) or names[0]
     editor = panel.editors[name]
     base = panel.slot.values()[name]
-    total, method, row_ms = [], [], []
+    out: dict = {k: [] for k in ("total", "screen", "method_row", "row", "metrics", "views")}
+    out.update({stage: [] for stage, _ in STAGES})
+    marks: dict = {}
+    _install_marks(win, key, marks)
+    moved = []
+    last_U = win.state.results[key].result.U
     for i in range(n):
         value = base * (1.1 if i % 2 == 0 else 1.0)
-        marks = {}
+        marks.clear()
         drawn = win.slot_drawn.connect(
             lambda k, m=marks: m.setdefault("drawn", time.perf_counter()) if k == key else None)
-        t0 = time.perf_counter()
+        # on screen: Qt composed the window with the new frame and swapped its buffers
+        swapped = win.grid.plotter.frameSwapped.connect(
+            lambda m=marks: m.setdefault("swapped", time.perf_counter()) if "drawn" in m else None)
+        marks["t0"] = time.perf_counter()
         if editor.spin is not None:
             editor.spin.setValue(value)  # the log editor's box; moves the slider too
         else:
             editor.slider.setValue(value)
         _wait(win.slot_finished, check=lambda k: k == key)
+        t_row = time.perf_counter()
+        if "swapped" not in marks:
+            _wait(win.grid.plotter.frameSwapped, 5000)
         win.slot_drawn.disconnect(drawn)
-        total.append(1000 * (marks["drawn"] - t0))
-        row_ms.append(1000 * (time.perf_counter() - t0))
-        method.append(1000 * win.state.results[key].row["seconds"])
+        win.grid.plotter.frameSwapped.disconnect(swapped)
+        res = win.state.results[key]
+        moved.append(float(np.abs(res.result.U - last_U).max()))
+        last_U = res.result.U
+        out["total"].append(1000 * (marks["drawn"] - marks["t0"]))
+        out["screen"].append(1000 * (marks["swapped"] - marks["t0"]))
+        out["row"].append(1000 * (t_row - marks["t0"]))
+        out["method_row"].append(1000 * res.row["seconds"])
+        prev = "t0"
+        for stage, mark in STAGES:
+            out[stage].append(1000 * (marks[mark] - marks[prev]))
+            prev = mark
+        out["metrics"].append(1000 * (marks["metrics_done"] - marks["metrics_start"]))
+        out["views"].append(marks.get("render_views", 0))
     vertices = win.state.mesh.report.vertices
     win.close()
-    return total, method, row_ms, vertices
+    return out, name, vertices, moved
 
 
 def main(argv=None) -> int:
@@ -265,6 +381,8 @@ def main(argv=None) -> int:
                     help="comma list of parts: launch, redraw, cancel, large (default: all)")
     ap.add_argument("--frames", type=int, default=20, help="camera moves on the large mesh")
     ap.add_argument("--preset", default="default", help="preset of ours for the redraw part")
+    ap.add_argument("--param", help="slider moved in the redraw part (default: per preset, "
+                    "REDRAW_PARAM)")
     args = ap.parse_args(argv)
     sys.path.insert(0, str(ROOT))
     from carpal_denoise.runtime import limit_blas_threads
@@ -295,27 +413,32 @@ def main(argv=None) -> int:
                   f"{statistics.median(big['moving_frame_ms']):.0f} ms (max "
                   f"{max(big['moving_frame_ms']):.0f}); full redraw when the camera rests "
                   f"{big['settle_ms']:.0f} ms")
-    if "launch" not in parts and "redraw" not in parts:
-        if args.json:
-            Path(args.json).write_text(json.dumps(numbers, indent=1))
-        return 0
-    launch, cpu = bench_launch(args.launches, args.mesh)
-    med_launch = statistics.median(launch)
-    print(f"launch to first frame: median {med_launch:.2f} s wall over {len(launch)} "
-          f"(min {min(launch):.2f}, max {max(launch):.2f}), median {statistics.median(cpu):.2f} s "
-          f"CPU; target <= {LAUNCH_TARGET_S} s")
-
-    total, method, row_ms, nv = bench_redraw(args.changes, args.mesh, args.preset)
-    med_total, med_method = statistics.median(total), statistics.median(method)
-    print(f"slider -> redrawn ours view ({nv} vertices): median {med_total:.0f} ms over "
-          f"{len(total)} (min {min(total):.0f}, max {max(total):.0f}); ours itself median "
-          f"{med_method:.0f} ms, the rest ~{med_total - med_method:.0f} ms; table row after "
-          f"{statistics.median(row_ms):.0f} ms; target <= {REDRAW_TARGET_MS:.0f} ms")
+    if "launch" in parts:
+        launch, cpu = bench_launch(args.launches, args.mesh)
+        numbers["launch_s"], numbers["launch_cpu_s"] = launch, cpu
+        print(f"launch to first frame: median {statistics.median(launch):.2f} s wall over "
+              f"{len(launch)} (min {min(launch):.2f}, max {max(launch):.2f}), median "
+              f"{statistics.median(cpu):.2f} s CPU; target <= {LAUNCH_TARGET_S} s")
+    if "redraw" in parts:
+        red, name, nv, moved = bench_redraw(args.changes, args.mesh, args.preset, args.param)
+        total = red["total"]
+        med_total, med_method = statistics.median(total), statistics.median(red["method_row"])
+        print(f"slider {name} -> redrawn ours:{args.preset} view ({nv} vertices): median "
+              f"{med_total:.0f} ms over {len(total)} (min {min(total):.0f}, max {max(total):.0f}); "
+              f"ours itself (result seconds) median {med_method:.0f} ms, the rest "
+              f"~{med_total - med_method:.0f} ms; table row after {statistics.median(red['row']):.0f} ms; "
+              f"target <= {REDRAW_TARGET_MS:.0f} ms")
+        scr = red["screen"]
+        print(f"  slider -> on screen (the window composed and swapped with the new frame): median "
+              f"{statistics.median(scr):.0f} ms (min {min(scr):.0f}, max {max(scr):.0f})")
+        print("  by stage, median (min-max) ms: " + "; ".join(
+            f"{stage} {statistics.median(red[stage]):.1f} ({min(red[stage]):.1f}-{max(red[stage]):.1f})"
+            for stage, _ in STAGES + (("metrics", None),)))
+        print(f"  views drawn per redraw: {sorted(set(red['views']))}; largest vertex change between "
+              f"consecutive results: min {min(moved):.3g} (the slider changes the result when > 0)")
+        numbers.update({"redraw": red, "param": name, "vertices": nv, "moved": moved})
     if args.json:
-        Path(args.json).write_text(json.dumps({
-            "launch_s": launch, "launch_cpu_s": cpu, "redraw_ms": total, "row_ms": row_ms,
-            "ours_ms": method, "vertices": nv,
-        }, indent=1))
+        Path(args.json).write_text(json.dumps(numbers, indent=1))
     return 0
 
 

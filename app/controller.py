@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import inspect
 import json
+import threading
 import time
 import warnings
 from collections import OrderedDict
@@ -263,6 +264,8 @@ class Controller:
         ``make_timer(msecs, callback) -> Timer``.
     clock : callable
         Seconds (monotonic), to merge the edits of one drag into one undo step.
+    wait_for_view : bool
+        Slot jobs wait for :meth:`view_shown` before their metrics (see :attr:`wait_for_view`).
 
     Signals
     -------
@@ -308,8 +311,13 @@ class Controller:
 
     def __init__(self, state: ViewerState, executor: Executor, *,
                  make_timer: Callable[[int, Callable], Timer] = ManualTimer,
-                 clock: Callable[[], float] = time.monotonic):
+                 clock: Callable[[], float] = time.monotonic, wait_for_view: bool = False):
         self.state = state
+        #: A slot job computes its metrics once :meth:`view_shown` says its surface is on
+        #: screen (see :func:`carpal_denoise.app.jobs.slot_job`); for a window that draws on
+        #: a thread of its own, not for :class:`InlineExecutor` (it would wait out the bound).
+        self.wait_for_view = wait_for_view
+        self._shown_events: dict[str, threading.Event] = {}
         self.executor = executor
         if isinstance(executor, InlineExecutor):
             executor.controller = self
@@ -576,7 +584,10 @@ class Controller:
             st.invalidate(key)
             self._slot_done(key, hit)
             return
-        self.executor.start(f"slot:{key}", slot_job, *slot_args(slot, st.case, st.draws),
+        shown = threading.Event() if self.wait_for_view else None
+        if shown is not None:
+            self._shown_events[key] = shown
+        self.executor.start(f"slot:{key}", slot_job, *slot_args(slot, st.case, st.draws, shown),
                             priority=priority)
         st.invalidate(key)  # the views hear of the run once it is live
 
@@ -632,6 +643,12 @@ class Controller:
         if st.finished():
             self._check_session()
             self.all_finished.emit()
+
+    def view_shown(self, key: str) -> None:
+        """The surface slot ``key``'s job yielded is on screen: its metrics may start."""
+        event = self._shown_events.pop(key, None)
+        if event is not None:
+            event.set()
 
     def edit_slot(self, key: str) -> None:
         """A slot's parameters or preset changed (in ``state``): rerun it.

@@ -6,6 +6,8 @@ controller's :class:`~carpal_denoise.app.controller.InlineExecutor` on the calli
 
 from __future__ import annotations
 
+import threading
+import time
 from collections.abc import Generator
 
 from carpal_denoise.evaluation.pipeline import Case
@@ -24,7 +26,13 @@ from .state import (
     preview,
 )
 
-__all__ = ["load_job", "noise_job", "report_job", "slot_args", "slot_job", "tune_job"]
+__all__ = ["SHOWN_WAIT_S", "load_job", "noise_job", "report_job", "slot_args", "slot_job", "tune_job"]
+
+#: Longest wait of a slot job, after yielding its drawable result, for the window to show
+#: it (``shown``) before computing the metrics; the wait yields every ``_SHOWN_POLL_S``, so
+#: the job can still be cancelled at once.
+SHOWN_WAIT_S = 0.3
+_SHOWN_POLL_S = 0.02
 
 
 def load_job(path) -> MeshData:
@@ -45,16 +53,22 @@ def noise_job(mesh: MeshData, noise: NoiseSettings) -> Case:
 
 
 def slot_job(
-    key: str, method: str, preset: str, overrides: dict, case: Case, draws: NoiseDraws | None = None
+    key: str, method: str, preset: str, overrides: dict, case: Case, draws: NoiseDraws | None = None,
+    shown: threading.Event | None = None,
 ) -> Generator[Progress | SlotResult | DrawRow, None, SlotResult]:
     """Run one method on a case and its further noise draws; return the measured result.
 
     Yields the method's progress (its fraction spread over the draws).  After the first
     draw's last step, a :class:`SlotResult` without CSV row is yielded (the view, which
-    shows the first draw, can be drawn while the metrics are computed); with several
+    shows the first draw, can be drawn before the metrics are computed); with several
     draws, a :class:`DrawRow` follows each measured draw.  The result is the first
     draw's, with every draw's row in ``draws``.  Closing this generator closes the
     method's generator at its current ``yield``.
+
+    With ``shown``, the metrics wait until the event is set (the window has the new
+    surface on screen) or :data:`SHOWN_WAIT_S` have passed: computed meanwhile, they
+    would hold the GIL and the cores against the render and Qt's composition of the
+    window (on a software renderer the redraw took about twice as long).
     """
     from dataclasses import replace
 
@@ -82,6 +96,8 @@ def slot_job(
         if i == 0:
             draft = preview(key, c, result)
             yield draft
+            if shown is not None:
+                yield from _await_shown(shown, Progress(1.0 / n, "drawing the result"))
             first = measure(key, c, result, draft)
             row = first.row
         else:
@@ -90,6 +106,13 @@ def slot_job(
         if n > 1:
             yield DrawRow(key, i, row)
     return replace(first, draws=tuple(rows))
+
+
+def _await_shown(shown: threading.Event, progress: Progress) -> Generator[Progress, None, None]:
+    """Wait for ``shown`` (at most :data:`SHOWN_WAIT_S`), yielding ``progress`` between polls."""
+    deadline = time.perf_counter() + SHOWN_WAIT_S
+    while not shown.wait(_SHOWN_POLL_S) and time.perf_counter() < deadline:
+        yield progress
 
 
 def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
@@ -108,6 +131,7 @@ def tune_job(method: str, preset: str, case: Case, budget: int) -> Generator:
         gen.close()
 
 
-def slot_args(slot: Slot, case: Case, draws: NoiseDraws | None = None) -> tuple:
+def slot_args(slot: Slot, case: Case, draws: NoiseDraws | None = None,
+              shown: threading.Event | None = None) -> tuple:
     """Arguments of :func:`slot_job` for a slot (copied, so later edits do not leak in)."""
-    return (slot.key, slot.method, slot.preset, dict(slot.overrides), case, draws)
+    return (slot.key, slot.method, slot.preset, dict(slot.overrides), case, draws, shown)

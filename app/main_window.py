@@ -58,6 +58,10 @@ __all__ = ["DEBOUNCE_MS", "MainWindow", "ViewerOptions"]
 
 #: Least interval between progress-bar updates.
 PROGRESS_MS = 100
+#: The progress bar is left as it is while every running job is a method run younger than
+#: this: any repaint makes Qt compose the whole window again (about 20 ms of software GL
+#: on 2 cores), which slowed a slider's run of ``ours`` by half; a short run just ends.
+PROGRESS_AFTER_MS = 250
 #: Least interval between two drawings of a running method's intermediate estimate
 #: (``Progress.estimate``); the newest one waits at most this long.
 ESTIMATE_MS = 100
@@ -191,7 +195,8 @@ class MainWindow(QMainWindow):
         # The run flow (scheduling, debounce, supersede, tuning, sessions, undo) has no Qt:
         # the window forwards the jobs' reports to it and draws what its events say.
         self.controller = Controller(self.state, self.runner,
-                                     make_timer=lambda ms, cb: _QtTimer(self, ms, cb))
+                                     make_timer=lambda ms, cb: _QtTimer(self, ms, cb),
+                                     wait_for_view=True)
         for sig, handler in ((self.runner.returned, self.controller.job_returned),
                              (self.runner.failed, self.controller.job_failed),
                              (self.runner.progressed, self.controller.job_progressed)):
@@ -201,6 +206,8 @@ class MainWindow(QMainWindow):
 
         self.grid = ComparisonGrid(self)
         self.setCentralWidget(self.grid)
+        self._presenting: set[str] = set()  # slots drawn whose frame is not on screen yet
+        self.grid.presented.connect(self._presented)
         self._build_docks()
         self._build_actions()
         self._build_status()
@@ -589,7 +596,7 @@ class MainWindow(QMainWindow):
         self._fractions[key] = fraction
         if not self._progress_timer.isActive():
             # QProgressBar repaints synchronously on setValue: at most 10 updates a second
-            self._progress_timer.start()
+            self._progress_timer.start(PROGRESS_MS)
 
     def _estimate_arrived(self, key: str, U) -> None:
         """Keep the newest intermediate surface of a running slot; draw it at most every
@@ -735,6 +742,18 @@ class MainWindow(QMainWindow):
         changed = self._recolor(render=False, rescale=not tuning, record=False)
         self.grid.render([key] if tuning and not changed else None)
         self.slot_drawn.emit(key)
+        # the job's metrics wait until this frame is on screen (a hidden view is never
+        # composed: at once)
+        if self.grid.plotter is not None and self.grid.plotter.isVisible():
+            self._presenting.add(key)
+        else:
+            self.controller.view_shown(key)
+
+    def _presented(self) -> None:
+        """The window shows the last frame: the drawn slots' metrics may start."""
+        keys, self._presenting = self._presenting, set()
+        for key in keys:
+            self.controller.view_shown(key)
 
     def _slot_done(self, key: str, res) -> None:
         st = self.state
@@ -876,11 +895,17 @@ class MainWindow(QMainWindow):
                 panel.show_tuned("tuning stopped")
             panel.set_tuning(running)
         if not self._progress_timer.isActive():
-            self._progress_timer.start()
+            self._progress_timer.start(PROGRESS_MS)
 
     def _refresh_progress_bar(self) -> None:
         live = self.runner.live_keys()
         self.cancel_button.setEnabled(bool(live) or self.figure_process is not None)
+        if live and all(k.startswith("slot:") for k in live):
+            now = time.perf_counter()
+            young = [PROGRESS_AFTER_MS - 1000 * (now - self._run_started.get(k[5:], 0.0)) for k in live]
+            if min(young) > 0:  # every run is young: look again when the oldest is not
+                self._progress_timer.start(int(min(young)) + 1)
+                return
         if not live:
             self._fractions.clear()
             value, text = (100 if self.state.finished() else 0), "idle"

@@ -142,6 +142,7 @@ class ComparisonGrid(QWidget):
     """
 
     rendered = Signal()
+    presented = Signal()  # Qt composed the window with the last frame and swapped its buffers
     probed = Signal(str, int)  # a click (no drag) on a view's surface: view key, face id
 
     def __init__(self, parent: QWidget | None = None, *, multi_samples: int = 1):
@@ -213,6 +214,7 @@ class ComparisonGrid(QWidget):
         p = QtInteractor(self, shape=shape, multi_samples=self._multi_samples, border=True,
                          border_color="#555555", border_width=1, auto_update=False)
         p.setAcceptDrops(False)  # the main window takes dropped files
+        p.frameSwapped.connect(self.presented)
         p.iren.clear_key_event_callbacks()  # the window's shortcuts replace pyvista's keys
         p.set_background(BACKGROUND)
         style = p.iren.interactor.GetInteractorStyle()

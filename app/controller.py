@@ -274,7 +274,7 @@ class Controller:
         One more noise draw of a slot was measured.
     estimate(key, vertices)
         A running slot yielded an intermediate surface (``Progress.estimate``); the
-        window may draw it.
+        window may draw it.  ``progress`` has given the same step's fraction just before.
     progress(job_key, fraction)
     all_finished
         Every enabled slot has a measured result for the current case.
@@ -501,10 +501,10 @@ class Controller:
             if self.state.slot(progress.key).enabled:
                 self.draw_measured.emit(progress)
             return
-        estimate = getattr(progress, "estimate", None)
-        if estimate is not None and key.startswith("slot:"):
-            self.estimate.emit(key[5:], estimate)
         self.progress.emit(key, float(progress.fraction))
+        estimate = getattr(progress, "estimate", None)
+        if estimate is not None and key.startswith("slot:"):  # after its fraction
+            self.estimate.emit(key[5:], estimate)
 
     # ================================================================ the run flow
     def _mesh_loaded(self, mesh) -> None:

@@ -220,7 +220,8 @@ class MainWindow(QMainWindow):
         self._render_timer = QTimer(self)
         self._render_timer.setSingleShot(True)
         self._render_timer.setInterval(0)
-        self._render_timer.timeout.connect(self.grid.render)
+        self._render_timer.timeout.connect(self._render_pending)
+        self._render_keys: set[str] | None = None  # views of the pending render (None: all)
         self._progress_timer = QTimer(self)
         self._progress_timer.setSingleShot(True)
         self._progress_timer.setInterval(PROGRESS_MS)
@@ -600,9 +601,13 @@ class MainWindow(QMainWindow):
 
     def _estimate_arrived(self, key: str, U) -> None:
         """Keep the newest intermediate surface of a running slot; draw it at most every
-        ESTIMATE_MS, and only once the run has lasted ESTIMATE_AFTER_MS."""
-        started = self._run_started.get(key, 0.0)
-        if 1000 * (time.perf_counter() - started) < ESTIMATE_AFTER_MS:
+        ESTIMATE_MS, only once the run has lasted ESTIMATE_AFTER_MS, and not when the run's
+        progress says it ends within ESTIMATE_MS (a render then would only delay the result)."""
+        elapsed = time.perf_counter() - self._run_started.get(key, 0.0)
+        if 1000 * elapsed < ESTIMATE_AFTER_MS:
+            return
+        done = self._fractions.get(f"slot:{key}", 0.0)
+        if done > 0 and 1000 * elapsed * (1 - done) / done < ESTIMATE_MS:
             return
         self._estimates[key] = U
         if not self._estimate_timer.isActive():
@@ -725,7 +730,7 @@ class MainWindow(QMainWindow):
                 if self.runner.is_live(f"slot:{k}") and not self.controller.is_drawn(k)
                 and self.state.slot(k).enabled and len(U) == len(self.state.case.noisy)]
         for k in keys:
-            self.grid.update_view(k, U=pending[k])
+            self.grid.show_estimate(k, pending[k])
         if keys:
             self.grid.render(keys)
             self._estimate_shown = time.perf_counter()
@@ -871,6 +876,7 @@ class MainWindow(QMainWindow):
         self.stop_figures()
 
     def _cancelled(self, live: list) -> None:
+        views = []  # only the cancelled views changed
         for key in live:
             if key.startswith("tune:"):
                 self.method_panels[key[5:]].show_tuned("tuning stopped")
@@ -878,8 +884,10 @@ class MainWindow(QMainWindow):
                 self.report_panel.show_report(self.state.mesh.model, ["report cancelled"])
             if key.startswith("slot:"):
                 k = key[5:]
+                self.grid.settle_estimate(k)  # the last estimate drawn, on the full mesh
                 self.grid.update_view(k, title=f"{self.state.slot(k).title()} · cancelled")
-        self._schedule_render()
+                views.append(k)
+        self._schedule_render(views)
         self.status_label.setText("cancelled")
         self._update_progress()
 
@@ -971,8 +979,18 @@ class MainWindow(QMainWindow):
         i = modes.index(self.color_panel.mode_key())
         self.color_panel.set_mode(modes[(i + 1) % len(modes)])
 
-    def _schedule_render(self) -> None:
+    def _schedule_render(self, keys: list[str] | None = None) -> None:
+        """Render soon: only the views ``keys`` when nothing else is pending, else all."""
+        if self._render_timer.isActive():
+            pending = self._render_keys
+            self._render_keys = None if pending is None or keys is None else pending | set(keys)
+        else:
+            self._render_keys = None if keys is None else set(keys)
         self._render_timer.start()
+
+    def _render_pending(self) -> None:
+        keys, self._render_keys = self._render_keys, None
+        self.grid.render(None if keys is None else sorted(keys))
 
     # ================================================================== tuning
     def tune_slot(self, key: str) -> None:

@@ -175,6 +175,9 @@ class ComparisonGrid(QWidget):
         self.proxy_actors: dict[str, pv.Actor] = {}
         self._lod = None  # (cluster, faces, source, counts) of the current mesh
         self.lod_active = False
+        #: Views that show a running method's estimate on their proxy (``show_estimate``),
+        #: with the estimate's vertices, applied to the full mesh by ``settle_estimate``.
+        self.estimates: dict[str, np.ndarray] = {}
         self._settle = QTimer(self)
         self._settle.setSingleShot(True)
         self._settle.setInterval(SETTLE_MS)
@@ -251,6 +254,7 @@ class ComparisonGrid(QWidget):
         self.lod_active = False
         self.proxies.clear()
         self.proxy_actors.clear()
+        self.estimates.clear()
         if len(F) <= LOD_FACES:
             self._lod = None
         elif not same_mesh or self._lod is None:
@@ -372,6 +376,8 @@ class ComparisonGrid(QWidget):
         mesh = self.meshes[key]
         if U is not None:
             mesh.points = np.asarray(U, dtype=np.float64)
+            if self.estimates.pop(key, None) is not None:  # the full mesh is shown again
+                self._show_proxy(key, self.lod_active)
         if angle is not None:
             mesh.cell_data[ANGLE] = np.asarray(angle, dtype=np.float64)
         if distance is not None:
@@ -391,6 +397,37 @@ class ComparisonGrid(QWidget):
                 proxy.point_data[DISTANCE] = proxy_points(distance, cluster, counts)
             if difference is not None:
                 proxy.point_data[DIFFERENCE] = proxy_points(difference, cluster, counts)
+
+    def show_estimate(self, key: str, U) -> None:
+        """Show a running method's intermediate vertices ``U`` in view ``key`` (no render).
+
+        A big mesh's view draws them on its coarse proxy (:data:`LOD_FACES`): software
+        rendering draws the full 618k-vertex mesh in about half a second, the proxy in
+        a few milliseconds, so estimates can follow each other every ~0.1 s.  The full
+        mesh is shown again by the next :meth:`update_view` with ``U`` (the result), or
+        with the last estimate by :meth:`settle_estimate`.
+        """
+        if key not in self.meshes:
+            return
+        if key not in self.proxies:
+            self.update_view(key, U=U)
+            return
+        cluster, _, _, counts = self._lod
+        self.proxies[key].points = proxy_points(U, cluster, counts)
+        self.estimates[key] = np.asarray(U)
+        self._show_proxy(key, True)
+
+    def settle_estimate(self, key: str) -> None:
+        """Put the last estimate shown on ``key``'s proxy on its full mesh (a stopped run)."""
+        U = self.estimates.get(key)
+        if U is not None:
+            self.update_view(key, U=U)
+
+    def _show_proxy(self, key: str, proxy: bool) -> None:
+        actor, pa = self.actors.get(key), self.proxy_actors.get(key)
+        if actor is not None and pa is not None:
+            actor.SetVisibility(not proxy)
+            pa.SetVisibility(proxy)
 
     # ---------------------------------------------------------------- point probe
     def _button_down(self, iren, _event) -> None:
@@ -462,9 +499,8 @@ class ComparisonGrid(QWidget):
         if not self.proxies or self.lod_active:
             return
         self.lod_active = True
-        for key, actor in self.actors.items():
-            actor.SetVisibility(False)
-            self.proxy_actors[key].SetVisibility(True)
+        for key in self.actors:
+            self._show_proxy(key, True)
 
     def end_interaction(self) -> None:
         """Back to the full meshes, drawn at once."""
@@ -472,9 +508,8 @@ class ComparisonGrid(QWidget):
         if not self.lod_active:
             return
         self.lod_active = False
-        for key, actor in self.actors.items():
-            actor.SetVisibility(True)
-            self.proxy_actors[key].SetVisibility(False)
+        for key in self.actors:
+            self._show_proxy(key, key in self.estimates)  # a running estimate stays coarse
         self.render()
 
     def apply_coloring(self, mode: str, clim, cmap: str | None, bar_title: str, *,
@@ -669,6 +704,8 @@ class ComparisonGrid(QWidget):
             raise RuntimeError("nothing is shown yet")
         scale = int(scale)
         self.end_interaction()  # never a proxy in a screenshot
+        for k in list(self.estimates):
+            self.settle_estimate(k)
         fonts = [(t.GetTextProperty(), TITLE_PT) for t in self.titles.values()] + self._bar_fonts
         for prop, size in fonts:  # text has a pixel size: scale it with the image
             prop.SetFontSize(size * scale)

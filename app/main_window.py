@@ -902,7 +902,8 @@ class MainWindow(QMainWindow):
             if not running and panel.tune_label.text() == "tuning…":
                 panel.show_tuned("tuning stopped")
             panel.set_tuning(running)
-        if not self._progress_timer.isActive():
+        # idle: within PROGRESS_MS even if a young run had put the refresh off
+        if not self._progress_timer.isActive() or not self.runner.live_keys():
             self._progress_timer.start(PROGRESS_MS)
 
     def _refresh_progress_bar(self) -> None:

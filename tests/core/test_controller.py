@@ -257,3 +257,41 @@ def test_a_mesh_with_the_same_faces_gets_the_same_topology():
     gc.collect()
     assert ref() is None  # nobody uses it: forgotten
     assert shared_topology(F, len(V)) is a.topology
+
+
+def test_slot_job_measures_once_the_view_is_shown_or_the_wait_is_over(monkeypatch):
+    """With an event, the metrics wait for it (yielding, so the job stays cancellable)
+    and at most ``SHOWN_WAIT_S``; without one they follow the preview at once."""
+    import threading
+
+    from carpal_denoise.app import jobs
+    from carpal_denoise.app.state import NoiseSettings, SlotResult, load_mesh_data, make_case
+    from carpal_denoise.mesh.io import default_mesh_path
+
+    case = make_case(load_mesh_data(default_mesh_path()), NoiseSettings(0.5, "normal", 0))
+
+    def items(shown):
+        gen = jobs.slot_job("laplacian:default", "laplacian", "default", {}, case, None, shown)
+        out = []
+        try:
+            while True:
+                out.append(next(gen))
+        except StopIteration as stop:
+            return out, stop.value
+
+    def waits(out):
+        i = next(i for i, x in enumerate(out) if isinstance(x, SlotResult))
+        return [x for x in out[i + 1:] if getattr(x, "message", "") == "drawing the result"]
+
+    monkeypatch.setattr(jobs, "SHOWN_WAIT_S", 0.2)
+    out, res = items(threading.Event())  # never set: the bound ends the wait
+    assert len(waits(out)) >= 2 and res.measured
+    shown = threading.Event()
+    shown.set()  # already on screen
+    out, res2 = items(shown)
+    assert waits(out) == [] and res2.measured
+    out, res3 = items(None)  # no window
+    assert waits(out) == []
+    for r in (res, res2):  # the same metrics whatever the wait
+        assert {k: v for k, v in r.row.items() if k != "seconds"} == {
+            k: v for k, v in res3.row.items() if k != "seconds"}

@@ -26,7 +26,7 @@ from carpal_denoise.evaluation.metrics import face_angle_error, vertex_distance
 from carpal_denoise.evaluation.noise import NOISE_MODELS, add_noise
 from carpal_denoise.evaluation.pipeline import CSV_COLUMNS, Case, row_for
 from carpal_denoise.evaluation.stats import Verdict, mean_sd, paired_best
-from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.mesh.topology import Topology, face_normals
 from carpal_denoise.mesh.validate import MeshError, MeshReport, as_mesh, mesh_report
 from carpal_denoise.registry import Method, Result, all_methods, get_method
 
@@ -433,9 +433,19 @@ def preview(key: str, case: Case, result: Result) -> SlotResult:
         angle = np.full(len(case.F), np.nan)
         distance = vertex_distance(case.noisy, result.U)
         return SlotResult(key, None, result, angle, distance)
-    angle = face_angle_error(case.clean, result.U, case.F)
+    angle = face_angle_error(case.clean, result.U, case.F, clean_normals=_clean_normals(case))
     distance = vertex_distance(case.clean, result.U)
     return SlotResult(key, None, result, angle, distance)
+
+
+def _clean_normals(case: Case) -> np.ndarray:
+    """Face normals of the case's clean mesh, kept with its topology (every run's preview
+    compares with them; about half of the preview's time)."""
+    kept = case.topology.derived.get("viewer_clean_normals")
+    if kept is None or kept[0] is not case.clean:
+        kept = (case.clean, face_normals(case.clean, case.F))
+        case.topology.derived["viewer_clean_normals"] = kept
+    return kept[1]
 
 
 def measure(key: str, case: Case, result: Result, draft: SlotResult | None = None) -> SlotResult:

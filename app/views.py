@@ -567,12 +567,15 @@ class ComparisonGrid(QWidget):
         self.last_drawn = list(self.keys) if keys is None or not PARTIAL_RENDER else list(keys)
         if keys is not None and PARTIAL_RENDER:
             draw = {self.keys.index(k) for k in keys if k in self.keys}
+            strips = [self.bar_renderer] if self.bar_renderer is not None else []
             for i, r in enumerate(p.renderers):
                 r.SetDraw(i in draw)
+            for r in strips:  # the colour range is unchanged: so is the bar (~2 ms of text)
+                r.SetDraw(False)
             try:
                 win.Render()
             finally:
-                for r in p.renderers:
+                for r in list(p.renderers) + strips:
                     r.SetDraw(True)  # interaction and expose events draw everything
         else:
             win.Render()

@@ -32,12 +32,15 @@ __all__ = [
 METRIC_NAMES = ("Eo_deg", "Ef", "Q", "mean_dist", "hausdorff", "volume_change", "flipped")
 
 
-def face_angle_error(V: np.ndarray, U: np.ndarray, F: np.ndarray) -> np.ndarray:
+def face_angle_error(V: np.ndarray, U: np.ndarray, F: np.ndarray, *,
+                     clean_normals: np.ndarray | None = None) -> np.ndarray:
     """Angle in degrees between clean and result unit face normals, per face ``(m,)``.
 
     A degenerate face (zero normal) on either side counts as 90 degrees.
+    ``clean_normals`` are ``face_normals(V, F)`` when the caller keeps them.
     """
-    return _angles(face_normals(V, F), face_normals(U, F))
+    NV = face_normals(V, F) if clean_normals is None else clean_normals
+    return _angles(NV, face_normals(U, F))
 
 
 def _angles(NV: np.ndarray, NU: np.ndarray) -> np.ndarray:

@@ -223,6 +223,9 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
 #: The slider ``bench_redraw`` moves, per preset: one that changes that preset's result
 #: (``default`` uses the normal kernel, h = inf, so ``bandwidth_scale`` changes nothing there).
 REDRAW_PARAM = {"default": "normal_sigma", "paper": "bandwidth_scale"}
+#: Pause before each slider change of ``bench_redraw``, so that each starts from a window at
+#: rest (the previous run's row and progress bar drawn, not composed during the next run).
+REST_S = 0.3
 #: Stages of a redraw, in order: name and the mark that ends it (see ``_install_marks``).
 STAGES = (("queue", "job_start"), ("method", "method_done"), ("preview", "draft_out"),
           ("hand-off", "gui_in"), ("update", "updated"), ("recolour", "recoloured"),
@@ -328,7 +331,8 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default", param: str |
     name = param or REDRAW_PARAM.get(preset) or names[0]
     editor = panel.editors[name]
     base = panel.slot.values()[name]
-    out: dict = {k: [] for k in ("total", "screen", "method_row", "row", "metrics", "views")}
+    out: dict = {k: [] for k in ("total", "screen", "method_row", "row", "metrics", "views",
+                                         "composed")}
     out.update({stage: [] for stage, _ in STAGES})
     marks: dict = {}
     _install_marks(win, key, marks)
@@ -336,12 +340,15 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default", param: str |
     last_U = win.state.results[key].result.U
     for i in range(n):
         value = base * (1.1 if i % 2 == 0 else 1.0)
+        # from rest: the last run's table row, progress bar and status are drawn
+        _sleep_events(REST_S)
         marks.clear()
         drawn = win.slot_drawn.connect(
             lambda k, m=marks: m.setdefault("drawn", time.perf_counter()) if k == key else None)
         # on screen: Qt composed the window with the new frame and swapped its buffers
         swapped = win.grid.plotter.frameSwapped.connect(
-            lambda m=marks: m.setdefault("swapped", time.perf_counter()) if "drawn" in m else None)
+            lambda m=marks: m.setdefault("swapped", time.perf_counter()) if "drawn" in m
+            else m.__setitem__("composed", m.get("composed", 0) + 1))
         marks["t0"] = time.perf_counter()
         if editor.spin is not None:
             editor.spin.setValue(value)  # the log editor's box; moves the slider too
@@ -366,6 +373,7 @@ def bench_redraw(n: int, mesh: str | None, preset: str = "default", param: str |
             prev = mark
         out["metrics"].append(1000 * (marks["metrics_done"] - marks["metrics_start"]))
         out["views"].append(marks.get("render_views", 0))
+        out["composed"].append(marks.get("composed", 0))
     vertices = win.state.mesh.report.vertices
     win.close()
     return out, name, vertices, moved
@@ -434,6 +442,8 @@ def main(argv=None) -> int:
         print("  by stage, median (min-max) ms: " + "; ".join(
             f"{stage} {statistics.median(red[stage]):.1f} ({min(red[stage]):.1f}-{max(red[stage]):.1f})"
             for stage, _ in STAGES + (("metrics", None),)))
+        print(f"  window compositions between the slider change and the draw (each costs the method "
+              f"CPU): {sorted(set(red['composed']))}")
         print(f"  views drawn per redraw: {sorted(set(red['views']))}; largest vertex change between "
               f"consecutive results: min {min(moved):.3g} (the slider changes the result when > 0)")
         numbers.update({"redraw": red, "param": name, "vertices": nv, "moved": moved})

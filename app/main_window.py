@@ -60,7 +60,8 @@ __all__ = ["DEBOUNCE_MS", "MainWindow", "ViewerOptions"]
 PROGRESS_MS = 100
 #: The progress bar is left as it is while every running job is a method run younger than
 #: this: any repaint makes Qt compose the whole window again (about 20 ms of software GL
-#: on 2 cores), which slowed a slider's run of ``ours`` by half; a short run just ends.
+#: on 2 cores, taken from the method: a repaint every 100 ms made a run of ``ours`` 1.7x
+#: slower at load 2.6); a short run just ends.
 PROGRESS_AFTER_MS = 250
 #: Least interval between two drawings of a running method's intermediate estimate
 #: (``Progress.estimate``); the newest one waits at most this long.

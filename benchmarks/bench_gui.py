@@ -221,7 +221,9 @@ def bench_large(frames: int, path: Path = LARGE_MESH) -> dict | None:
 
 
 #: The slider ``bench_redraw`` moves, per preset: one that changes that preset's result
-#: (``default`` uses the normal kernel, h = inf, so ``bandwidth_scale`` changes nothing there).
+#: (``default`` uses the normal kernel, h = inf, so ``bandwidth_scale`` changes nothing there;
+#: for ``paper`` it moves vertices by only ~6e-8 on the default bone, but the run is redone
+#: in full; ``moved`` in the output says how much each change moved the result).
 REDRAW_PARAM = {"default": "normal_sigma", "paper": "bandwidth_scale"}
 #: Pause before each slider change of ``bench_redraw``, so that each starts from a window at
 #: rest (the previous run's row and progress bar drawn, not composed during the next run).

@@ -58,6 +58,11 @@ __all__ = ["DEBOUNCE_MS", "MainWindow", "ViewerOptions"]
 
 #: Least interval between progress-bar updates.
 PROGRESS_MS = 100
+#: The progress bar is left as it is while every running job is a method run younger than
+#: this: any repaint makes Qt compose the whole window again (about 20 ms of software GL
+#: on 2 cores, taken from the method: a repaint every 100 ms made a run of ``ours`` 1.7x
+#: slower at load 2.6); a short run just ends.
+PROGRESS_AFTER_MS = 250
 #: Least interval between two drawings of a running method's intermediate estimate
 #: (``Progress.estimate``); the newest one waits at most this long.
 ESTIMATE_MS = 100
@@ -191,7 +196,8 @@ class MainWindow(QMainWindow):
         # The run flow (scheduling, debounce, supersede, tuning, sessions, undo) has no Qt:
         # the window forwards the jobs' reports to it and draws what its events say.
         self.controller = Controller(self.state, self.runner,
-                                     make_timer=lambda ms, cb: _QtTimer(self, ms, cb))
+                                     make_timer=lambda ms, cb: _QtTimer(self, ms, cb),
+                                     wait_for_view=True)
         for sig, handler in ((self.runner.returned, self.controller.job_returned),
                              (self.runner.failed, self.controller.job_failed),
                              (self.runner.progressed, self.controller.job_progressed)):
@@ -201,6 +207,8 @@ class MainWindow(QMainWindow):
 
         self.grid = ComparisonGrid(self)
         self.setCentralWidget(self.grid)
+        self._presenting: set[str] = set()  # slots drawn whose frame is not on screen yet
+        self.grid.presented.connect(self._presented)
         self._build_docks()
         self._build_actions()
         self._build_status()
@@ -213,7 +221,8 @@ class MainWindow(QMainWindow):
         self._render_timer = QTimer(self)
         self._render_timer.setSingleShot(True)
         self._render_timer.setInterval(0)
-        self._render_timer.timeout.connect(self.grid.render)
+        self._render_timer.timeout.connect(self._render_pending)
+        self._render_keys: set[str] | None = None  # views of the pending render (None: all)
         self._progress_timer = QTimer(self)
         self._progress_timer.setSingleShot(True)
         self._progress_timer.setInterval(PROGRESS_MS)
@@ -589,13 +598,17 @@ class MainWindow(QMainWindow):
         self._fractions[key] = fraction
         if not self._progress_timer.isActive():
             # QProgressBar repaints synchronously on setValue: at most 10 updates a second
-            self._progress_timer.start()
+            self._progress_timer.start(PROGRESS_MS)
 
     def _estimate_arrived(self, key: str, U) -> None:
         """Keep the newest intermediate surface of a running slot; draw it at most every
-        ESTIMATE_MS, and only once the run has lasted ESTIMATE_AFTER_MS."""
-        started = self._run_started.get(key, 0.0)
-        if 1000 * (time.perf_counter() - started) < ESTIMATE_AFTER_MS:
+        ESTIMATE_MS, only once the run has lasted ESTIMATE_AFTER_MS, and not when the run's
+        progress says it ends within ESTIMATE_MS (a render then would only delay the result)."""
+        elapsed = time.perf_counter() - self._run_started.get(key, 0.0)
+        if 1000 * elapsed < ESTIMATE_AFTER_MS:
+            return
+        done = self._fractions.get(f"slot:{key}", 0.0)
+        if done > 0 and 1000 * elapsed * (1 - done) / done < ESTIMATE_MS:
             return
         self._estimates[key] = U
         if not self._estimate_timer.isActive():
@@ -718,7 +731,7 @@ class MainWindow(QMainWindow):
                 if self.runner.is_live(f"slot:{k}") and not self.controller.is_drawn(k)
                 and self.state.slot(k).enabled and len(U) == len(self.state.case.noisy)]
         for k in keys:
-            self.grid.update_view(k, U=pending[k])
+            self.grid.show_estimate(k, pending[k])
         if keys:
             self.grid.render(keys)
             self._estimate_shown = time.perf_counter()
@@ -735,6 +748,18 @@ class MainWindow(QMainWindow):
         changed = self._recolor(render=False, rescale=not tuning, record=False)
         self.grid.render([key] if tuning and not changed else None)
         self.slot_drawn.emit(key)
+        # the job's metrics wait until this frame is on screen (a hidden view is never
+        # composed: at once)
+        if self.grid.plotter is not None and self.grid.plotter.isVisible():
+            self._presenting.add(key)
+        else:
+            self.controller.view_shown(key)
+
+    def _presented(self) -> None:
+        """The window shows the last frame: the drawn slots' metrics may start."""
+        keys, self._presenting = self._presenting, set()
+        for key in keys:
+            self.controller.view_shown(key)
 
     def _slot_done(self, key: str, res) -> None:
         st = self.state
@@ -852,6 +877,7 @@ class MainWindow(QMainWindow):
         self.stop_figures()
 
     def _cancelled(self, live: list) -> None:
+        views = []  # only the cancelled views changed
         for key in live:
             if key.startswith("tune:"):
                 self.method_panels[key[5:]].show_tuned("tuning stopped")
@@ -859,8 +885,10 @@ class MainWindow(QMainWindow):
                 self.report_panel.show_report(self.state.mesh.model, ["report cancelled"])
             if key.startswith("slot:"):
                 k = key[5:]
+                self.grid.settle_estimate(k)  # the last estimate drawn, on the full mesh
                 self.grid.update_view(k, title=f"{self.state.slot(k).title()} · cancelled")
-        self._schedule_render()
+                views.append(k)
+        self._schedule_render(views)
         self.status_label.setText("cancelled")
         self._update_progress()
 
@@ -875,12 +903,19 @@ class MainWindow(QMainWindow):
             if not running and panel.tune_label.text() == "tuning…":
                 panel.show_tuned("tuning stopped")
             panel.set_tuning(running)
-        if not self._progress_timer.isActive():
-            self._progress_timer.start()
+        # idle: within PROGRESS_MS even if a young run had put the refresh off
+        if not self._progress_timer.isActive() or not self.runner.live_keys():
+            self._progress_timer.start(PROGRESS_MS)
 
     def _refresh_progress_bar(self) -> None:
         live = self.runner.live_keys()
         self.cancel_button.setEnabled(bool(live) or self.figure_process is not None)
+        if live and all(k.startswith("slot:") for k in live):
+            now = time.perf_counter()
+            young = [PROGRESS_AFTER_MS - 1000 * (now - self._run_started.get(k[5:], 0.0)) for k in live]
+            if min(young) > 0:  # every run is young: look again when the oldest is not
+                self._progress_timer.start(int(min(young)) + 1)
+                return
         if not live:
             self._fractions.clear()
             value, text = (100 if self.state.finished() else 0), "idle"
@@ -946,8 +981,18 @@ class MainWindow(QMainWindow):
         i = modes.index(self.color_panel.mode_key())
         self.color_panel.set_mode(modes[(i + 1) % len(modes)])
 
-    def _schedule_render(self) -> None:
+    def _schedule_render(self, keys: list[str] | None = None) -> None:
+        """Render soon: only the views ``keys`` when nothing else is pending, else all."""
+        if self._render_timer.isActive():
+            pending = self._render_keys
+            self._render_keys = None if pending is None or keys is None else pending | set(keys)
+        else:
+            self._render_keys = None if keys is None else set(keys)
         self._render_timer.start()
+
+    def _render_pending(self) -> None:
+        keys, self._render_keys = self._render_keys, None
+        self.grid.render(None if keys is None else sorted(keys))
 
     # ================================================================== tuning
     def tune_slot(self, key: str) -> None:

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import os
 
-__all__ = ["keep_freed_memory", "limit_blas_threads", "product_threads"]
+__all__ = ["keep_freed_memory", "limit_blas_threads", "no_huge_pages", "product_threads",
+           "release_freed_memory"]
 
 #: Environment variable: threads for the large sparse products of ``ours`` (default: up to 2).
 THREADS_ENV = "CARPAL_DENOISE_THREADS"
@@ -39,6 +41,20 @@ def limit_blas_threads() -> int:
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
 
 
+@functools.cache
+def _libc():
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        return ctypes.CDLL(name)
+    except OSError:
+        return None
+
+
 def keep_freed_memory() -> bool:
     """Let glibc keep freed large blocks for reuse instead of unmapping them; True if set.
 
@@ -47,24 +63,47 @@ def keep_freed_memory() -> bool:
     array is page-faulted again (at 618k vertices about 2.8 s of system time per CLI
     run, docs/ours-speed.md).  This raises the mmap threshold to its 32 MB maximum and
     the trim threshold to 1 GB: freed memory stays in the heap and is reused.  Peak
-    RSS rose by 33 MB (3 %) at 618k in that measurement.  A no-op
-    returning False where glibc's ``mallopt`` is not available.
+    RSS rose by 33 MB (3 %) at 618k in that measurement; :func:`release_freed_memory`
+    hands the kept blocks back between phases.  A no-op returning False where glibc's
+    ``mallopt`` is not available.
     """
-    import ctypes
-    import ctypes.util
-
-    name = ctypes.util.find_library("c")
-    if name is None:
-        return False
-    try:
-        libc = ctypes.CDLL(name)
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
+    libc = _libc()
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:
         return False
     ok = mallopt(_M_MMAP_THRESHOLD, 32 * 1024 * 1024)
     ok &= mallopt(_M_TRIM_THRESHOLD, 1024 * 1024 * 1024)
     ok &= mallopt(_M_TOP_PAD, 64 * 1024 * 1024)
     return bool(ok)
+
+
+def release_freed_memory() -> bool:
+    """Return the free memory that glibc keeps (:func:`keep_freed_memory`) to the system.
+
+    For the end of a phase whose temporaries the next phase will not reuse: what it
+    keeps would otherwise add to the peak resident size.  True if glibc released any;
+    False where ``malloc_trim`` is not available.
+    """
+    trim = getattr(_libc(), "malloc_trim", None)
+    return bool(trim(0)) if trim is not None else False
+
+
+def no_huge_pages() -> bool:
+    """Stop numpy from asking the kernel for transparent huge pages; True if it did before.
+
+    numpy marks every array of 4 MB or more ``MADV_HUGEPAGE``.  Where free memory is
+    fragmented or the kernel (or, in a virtual machine, the host) must first back it, the
+    first touch of each 2 MB page stalls: on the 2-core test VM a fresh 1 GB array took
+    0.2-11.8 s to fill with huge pages and 0.4 s without, and a 618k ``ours`` run spent
+    1-7 s of system time in faults, against 0.3 s without (its user time changed by
+    less than the noise, docs in ``benchmarks/bench_cli.py``).
+    """
+    try:
+        from numpy._core import multiarray
+    except ImportError:  # numpy < 2
+        from numpy.core import multiarray
+    setter = getattr(multiarray, "_set_madvise_hugepage", None)
+    return bool(setter(False)) if setter is not None else False
 
 
 def product_threads() -> int:

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from carpal_denoise.mesh.validate import MeshError
-from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads
+from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads, no_huge_pages, release_freed_memory
 
 __all__ = ["main"]
 
@@ -104,6 +104,8 @@ def _add_run(sub) -> None:
     p.add_argument("--save-session", metavar="FILE",
                    help="save this run (mesh sha256, noise, method, parameters, result) as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no table on stdout")
+    p.add_argument("--timings", action="store_true",
+                   help="print the wall and CPU seconds and the peak memory of each phase on stderr")
 
 
 def _add_bench(sub) -> None:
@@ -398,28 +400,42 @@ def _cmd_run(args) -> int:
     if args.save_session is not None:
         _check_writable_target(args.save_session, inputs, (".json",))
     from carpal_denoise.cli.progress import Bar
+    from carpal_denoise.cli.timing import Phases
     from carpal_denoise.evaluation.pipeline import row_for
     from carpal_denoise.registry import get_method
 
+    phases = Phases(enabled=args.timings)
     with Bar(spec.name, enabled=False if args.quiet else None) as bar:
         bar.step(f"reading {Path(input_path).name}"
                  + (f", adding noise {noise:g}" if noise is not None else ""))
+        phases.start("read" + (" + noise" if noise is not None else ""))
         case = load_case(input_path, noise=noise, noise_model=noise_model, seed=seed,
                          clean_path=clean_path)
+        release_freed_memory()  # the reader's and the noise's temporaries
         bar.step("starting", 0.0)
-        # evaluate() is this run followed by row_for; split here to show "measuring"
+        phases.start(f"method {spec.key}")
+        # evaluate() is this run followed by row_for; split here to show "measuring".
+        # No callback without a bar: then the method need not copy intermediate estimates
         result = get_method(spec.name).run(case.noisy, case.F, preset=spec.preset,
-                                           topology=case.topology, callback=bar, **spec.params)
+                                           topology=case.topology,
+                                           callback=bar if bar.enabled else None, **spec.params)
+        # one run: the solvers and graphs the method keeps for the next one go now
+        case.topology.derived.clear()
+        release_freed_memory()
         bar.step("measuring", 1.0)
+        phases.start("metrics")
         row = row_for(case, result)
         if args.out:
             from carpal_denoise.mesh.io import write_mesh
 
             bar.step(f"writing {Path(args.out).name}", 1.0)
+            phases.start("write")
             write_mesh(args.out, result.U, case.F, protect=inputs)
     row["preset"] = spec.row_preset
     protect = inputs
     if args.csv:
+        if not args.out:
+            phases.start("write")
         write_csv(args.csv, [row], protect=protect)
     if session is not None and session.results:
         from carpal_denoise.experiments.session import compare_results
@@ -436,6 +452,7 @@ def _cmd_run(args) -> int:
                             seed=seed, clean=clean_path)
         s.results = [row]
         save_session(args.save_session, s, protect=protect)
+    phases.stop()
     if not args.quiet:
         _print_row(row, truth=case.has_truth)
         if not case.has_truth:
@@ -551,6 +568,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     _silence_vtk()
     limit_blas_threads()
     keep_freed_memory()  # large arrays reused, not faulted in again (glibc)
+    no_huge_pages()  # no stalls on first touching 2 MB pages
     commands = _plugin_commands()
     parser = build_parser(commands)
     try:

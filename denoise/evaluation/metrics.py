@@ -11,7 +11,7 @@ import numpy as np
 
 from carpal_denoise.mesh.topology import (
     Topology,
-    _cross,
+    _corner_quality,
     _unit,
     face_areas,
     face_normals,
@@ -51,7 +51,10 @@ def face_normal_error(V: np.ndarray, U: np.ndarray, F: np.ndarray) -> float:
 
 
 def _normal_error(NV: np.ndarray, NU: np.ndarray, area: np.ndarray) -> float:
-    diff = np.linalg.norm(NV - NU, axis=1)
+    return _weighted_mean(np.linalg.norm(NV - NU, axis=1), area)
+
+
+def _weighted_mean(diff: np.ndarray, area: np.ndarray) -> float:
     total = area.sum()
     if total <= 0:
         return float(diff.mean())
@@ -126,32 +129,68 @@ def compute_metrics(
     """
     U = np.asarray(U, dtype=np.float64)
     F = np.asarray(F, dtype=np.int64)
-    CU = _cross(U, F)  # the result's area vectors, shared by Q, Eo and Ef
-    Q = _mean_finite(triangle_quality(U, F, cross=CU))
     nan = float("nan")
-    if V_clean is None:
+    V = None
+    if V_clean is not None:
+        V = np.asarray(V_clean, dtype=np.float64)
+        if V.shape != U.shape:
+            raise MeshError(f"clean mesh has shape {V.shape}, result has shape {U.shape}")
+        if closed is None:
+            topo = topology if topology is not None else Topology(F, len(V))
+            closed = bool(np.all(topo.edge_face_count == 2))
+    faces = _face_terms(V, U, F, volume=bool(closed))
+    Q = _mean_finite(faces["quality"])
+    if V is None:
         return Metrics(nan, nan, Q, nan, nan, nan, nan)
-    V = np.asarray(V_clean, dtype=np.float64)
-    if V.shape != U.shape:
-        raise MeshError(f"clean mesh has shape {V.shape}, result has shape {U.shape}")
-    NV, NU = _unit(_cross(V, F)), _unit(CU)
-    angles = _angles(NV, NU)
+    angles = faces["angle"]
     dist = vertex_distance(V, U)
     diag = float(np.linalg.norm(V.max(axis=0) - V.min(axis=0))) or 1.0
-    if closed is None:
-        topo = topology if topology is not None else Topology(F, len(V))
-        closed = bool(np.all(topo.edge_face_count == 2))
     vol_change = nan
     if closed:
-        v0 = signed_volume(V, F)
+        v0 = float(faces["volume_clean"].sum() / 6.0)
         if v0 != 0:
-            vol_change = (signed_volume(U, F) - v0) / abs(v0)
+            vol_change = (float(faces["volume"].sum() / 6.0) - v0) / abs(v0)
     return Metrics(
         Eo_deg=float(angles.mean()),
-        Ef=_normal_error(NV, NU, 0.5 * np.linalg.norm(CU, axis=1)),
+        Ef=_weighted_mean(faces["normal_diff"], faces["area"]),
         Q=Q,
         mean_dist=float(dist.mean() / diag),
         hausdorff=float(dist.max() / diag),
         volume_change=float(vol_change),
         flipped=int((angles > 90.0).sum()),
     )
+
+
+#: Faces per block of :func:`_face_terms` (its temporaries stay in the cache).
+_BLOCK = 1 << 16
+
+
+def _face_terms(V: np.ndarray | None, U: np.ndarray, F: np.ndarray, *, volume: bool) -> dict:
+    """Per-face terms of the metrics, computed in blocks of faces.
+
+    Each value is what the whole-array formulas of this module give (every face's terms
+    are computed from its own corners only, by the same operations), so the metrics
+    reduce these arrays exactly as before; a block's corner coordinates are gathered
+    once and shared by every term.  ``V`` None: the quality alone.
+    """
+    m = len(F)
+    keys = ["quality"] + (["angle", "normal_diff", "area"] if V is not None else [])
+    keys += ["volume", "volume_clean"] if V is not None and volume else []
+    out = {k: np.empty(m) for k in keys}
+    for lo in range(0, m, _BLOCK):
+        f = F[lo:lo + _BLOCK]
+        sl = slice(lo, lo + len(f))
+        u0, u1, u2 = (np.take(U, f[:, k], axis=0) for k in range(3))
+        CU = np.cross(u1 - u0, u2 - u0)  # as _cross(U, F)
+        out["quality"][sl] = _corner_quality(u0, u1, u2, CU)
+        if V is None:
+            continue
+        v0, v1, v2 = (np.take(V, f[:, k], axis=0) for k in range(3))
+        NV, NU = _unit(np.cross(v1 - v0, v2 - v0)), _unit(CU)
+        out["angle"][sl] = _angles(NV, NU)
+        out["normal_diff"][sl] = np.linalg.norm(NV - NU, axis=1)
+        out["area"][sl] = 0.5 * np.linalg.norm(CU, axis=1)
+        if volume:
+            out["volume"][sl] = np.einsum("ij,ij->i", u0, np.cross(u1, u2))
+            out["volume_clean"][sl] = np.einsum("ij,ij->i", v0, np.cross(v1, v2))
+    return out

@@ -50,9 +50,11 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     vertices (and vertices whose face normals cancel) get the zero vector.
     """
     C = _cross(V, F)
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, F[:, k], C)
+    corners = F.T.ravel()  # corner 0 of every face, then corner 1, then corner 2
+    N = np.empty((len(V), 3))
+    for d in range(3):
+        # bincount adds in input order: the sums of ``np.add.at`` over the corners in turn
+        N[:, d] = np.bincount(corners, weights=np.tile(C[:, d], 3), minlength=len(V))
     return _unit(N)
 
 
@@ -62,10 +64,16 @@ def triangle_quality(V: np.ndarray, F: np.ndarray, *, cross: np.ndarray | None =
     Faces with zero area or a zero-length edge get ``inf``.  ``cross``: the faces' area
     vectors ``(v1 - v0) x (v2 - v0)`` if already computed.
     """
-    a = np.linalg.norm(V[F[:, 1]] - V[F[:, 2]], axis=1)
-    b = np.linalg.norm(V[F[:, 2]] - V[F[:, 0]], axis=1)
-    c = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)
-    area4 = 2.0 * np.linalg.norm(_cross(V, F) if cross is None else cross, axis=1)  # 4 * area
+    corners = [np.take(V, F[:, k], axis=0) for k in range(3)]
+    return _corner_quality(*corners, _cross(V, F) if cross is None else cross)
+
+
+def _corner_quality(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, cross: np.ndarray) -> np.ndarray:
+    """:func:`triangle_quality` of the faces with corners ``p0, p1, p2`` and area vectors ``cross``."""
+    a = np.linalg.norm(p1 - p2, axis=1)
+    b = np.linalg.norm(p2 - p0, axis=1)
+    c = np.linalg.norm(p0 - p1, axis=1)
+    area4 = 2.0 * np.linalg.norm(cross, axis=1)  # 4 * area
     shortest = np.minimum(np.minimum(a, b), c)
     with np.errstate(divide="ignore", invalid="ignore"):
         q = (a * b * c) / area4 / shortest
@@ -111,36 +119,42 @@ class Topology:
 
     # ----------------------------------------------------------------- edges
     @cached_property
-    def _half_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Undirected edges (sorted pairs), the edge of each face side and use counts."""
-        F = self.F
-        first = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
-        second = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+    def _edge_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """Undirected edges (sorted pairs) and how many face sides use each."""
+        F, n = self.F, self.n_vertices
+        first = F.T.ravel()  # sides (0,1), (1,2), (2,0) of every face, side by side
+        second = F[:, [1, 2, 0]].T.ravel()
         low, high = np.minimum(first, second), np.maximum(first, second)
         keep = low != high  # a repeated index is no edge
-        key = low * self.n_vertices + high
-        key = np.where(keep, key, -1)
-        uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-        valid = uniq >= 0
-        offset = int((~valid).sum())
-        edges = np.stack([uniq[valid] // self.n_vertices, uniq[valid] % self.n_vertices], 1)
-        side_edge = inverse.reshape(-1) - offset  # -1 for sides that are no edge
-        return edges.astype(np.int64), side_edge.reshape(3, -1).T.copy(), counts[valid]
+        # CSR conversion sorts by (low, high) and adds the ones of repeated sides
+        use = sp.csr_matrix((np.ones(int(keep.sum())), (low[keep], high[keep])), shape=(n, n))
+        use.sum_duplicates()
+        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(use.indptr))
+        edges = np.stack([rows, use.indices.astype(np.int64)], 1)
+        return edges, use.data.astype(np.int64)
 
     @cached_property
     def edges(self) -> np.ndarray:
         """Undirected edges ``(E, 2)`` with ``edges[:, 0] < edges[:, 1]``, sorted."""
-        return self._half_edges[0]
+        return self._edge_table[0]
 
     @cached_property
     def face_edges(self) -> np.ndarray:
         """Edge index of each face side ``(m, 3)``: sides (0,1), (1,2), (2,0); -1 if degenerate."""
-        return self._half_edges[1]
+        F = self.F
+        first, second = F.T.ravel(), F[:, [1, 2, 0]].T.ravel()
+        keep = first != second
+        side = np.full(len(first), -1, np.int64)
+        if keep.any():
+            # the adjacency stores each edge's index at both of its ends
+            found = self.adjacency[first[keep], second[keep]]
+            side[keep] = np.asarray(found, dtype=np.int64).ravel()
+        return side.reshape(3, -1).T.copy()
 
     @cached_property
     def edge_face_count(self) -> np.ndarray:
         """Number of faces using each edge ``(E,)``: 1 boundary, 2 manifold, >2 non-manifold."""
-        return self._half_edges[2]
+        return self._edge_table[1]
 
     @cached_property
     def boundary_vertices(self) -> np.ndarray:
@@ -236,7 +250,7 @@ class Topology:
     def face_adjacency_vertex(self) -> sp.csr_matrix:
         """Faces sharing at least one vertex ``(m, m)`` CSR, diagonal included."""
         A = self.vertex_faces
-        B = (A.T @ A).tocsr()
+        B = A.T.tocsr() @ A  # CSR times CSR: no (m, m) format conversion
         B.data[:] = 1.0
         B.sort_indices()
         return B

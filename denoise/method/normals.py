@@ -47,6 +47,7 @@ from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import cg
 from carpal_denoise.registry import Progress
+from carpal_denoise.runtime import release_freed_memory
 
 __all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "auto_choice", "auto_steps", "crease_score",
            "face_filter_steps", "facing_share", "feature_share", "filter_face_normals",
@@ -197,12 +198,31 @@ def filter_face_normals(graph: FaceGraph, N0: np.ndarray, C: np.ndarray, *, iter
     return g
 
 
-def _rows(topology: Topology, B: sp.csr_matrix) -> np.ndarray:
-    """Row index of every stored entry of ``B`` (cached with the topology)."""
-    store = topology.derived.setdefault("method.normals", {})
-    if "ring-rows" not in store:
-        store["ring-rows"] = np.repeat(np.arange(B.shape[0]), np.diff(B.indptr))
-    return store["ring-rows"]
+def _patch_argmin(values: np.ndarray, topology: Topology) -> tuple[np.ndarray, np.ndarray]:
+    """Least ``values`` over the patch of every face and the lowest face index holding it.
+
+    The patch of face ``j`` (row ``j`` of ``topology.face_adjacency_vertex``) is the union
+    of the face rings of its corners, so its least value is the least of its corners'
+    ring minima, and the lowest face index holding it the lowest among those of the
+    corners whose ring minimum it is: exact, over the ``3 m`` corner entries instead of
+    the ``(m, m)`` patch pattern.
+    """
+    ring = topology.vertex_faces  # sorted rows: the faces around each vertex
+    counts = np.diff(ring.indptr)
+    used = np.flatnonzero(counts)
+    vals = values.take(ring.indices)
+    ring_min = np.full(topology.n_vertices, np.inf)
+    ring_min[used] = np.minimum.reduceat(vals, ring.indptr[used])
+    at = np.flatnonzero(vals == np.repeat(ring_min, counts))
+    owner = np.searchsorted(ring.indptr, at, side="right") - 1
+    first = np.ones(len(at), bool)
+    first[1:] = owner[1:] != owner[:-1]  # ascending rows: the first hit is the lowest face
+    ring_arg = np.zeros(topology.n_vertices, np.int64)
+    ring_arg[owner[first]] = ring.indices.take(at[first])
+    corner_min = ring_min.take(topology.F)
+    lowest = corner_min.min(axis=1)
+    pick = np.where(corner_min == lowest[:, None], ring_arg.take(topology.F), np.iinfo(np.int64).max)
+    return lowest, pick.min(axis=1)
 
 
 def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
@@ -223,18 +243,15 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
     crease the own patch straddles it and spreads much more.
     """
     B = topology.face_adjacency_vertex
-    S = B @ (areas[:, None] * N)
-    total = B @ areas
+    # one product for the patch sums of a n and of a (column by column the same sums)
+    ST = B @ np.column_stack([areas[:, None] * N, areas])
+    S, total = ST[:, :3], ST[:, 3]
     spread = 1.0 - np.divide(np.sqrt(np.einsum("ij,ij->i", S, S)), total, out=np.zeros_like(total),
                              where=total > 0)
-    vals = spread.take(B.indices)
-    starts = B.indptr[:-1]
-    lowest = np.minimum.reduceat(vals, starts) if len(vals) else np.zeros(0)
-    rows = _rows(topology, B)
-    at = np.flatnonzero(vals == lowest.take(rows))  # ascending: the first per row is lowest
-    first = np.ones(len(at), bool)
-    first[1:] = rows.take(at[1:]) != rows.take(at[:-1])
-    best = B.indices.take(at[first])
+    del ST, total
+    # the patches containing face i are the patches of the faces in i's own patch
+    # (sharing a vertex is symmetric), so the least spread among them is a patch minimum
+    lowest, best = _patch_argmin(spread, topology)
     if ratio is not None:
         own = spread <= float(ratio) * lowest + 1e-12
         best = np.where(own, np.arange(len(best)), best)
@@ -374,6 +391,11 @@ def facing_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, smoothing:
     return float(area[N @ m > 0].sum()) / total if total > 0 else 0.0
 
 
+#: Topology attributes that only the detector and the face scheme read.
+_DETECTOR_ARRAYS = ("face_adjacency_vertex", "face_adjacency_edge", "face_edge_incidence", "face_edges",
+                    "vertex_faces")
+
+
 def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
     """What ``scheme='auto'`` runs on ``V``: ``'vertices'``, ``'face-normals'`` or ``'both'``.
 
@@ -392,6 +414,7 @@ def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
     last = topology.derived.get("method.normals.choice")
     if last is not None and last[0] == key:
         return last[1]
+    before = set(topology.__dict__)
     if p.get("feature_detector", "share") == "score":
         if crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]):
             choice = "both"
@@ -404,10 +427,12 @@ def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
         choice = "both" if share >= float(p["feature_threshold"]) else "vertices"
     topology.derived["method.normals.choice"] = (key, choice)
     if choice == "vertices":
-        # the vertex scheme needs none of the detector's face-ring arrays (about 320 MB at
-        # 1.2M faces): free them before its solver allocates; they are rebuilt on demand
-        topology.__dict__.pop("face_adjacency_vertex", None)
-        topology.derived.get("method.normals", {}).pop("ring-rows", None)
+        # the vertex scheme needs none of the face arrays the detector built (about 320 MB
+        # at 1.2M faces): free them before its solver allocates; they are rebuilt on demand
+        for name in _DETECTOR_ARRAYS:
+            if name not in before:
+                topology.__dict__.pop(name, None)
+        release_freed_memory()
     return choice
 
 

@@ -126,12 +126,13 @@ class Topology:
         second = F[:, [1, 2, 0]].T.ravel()
         low, high = np.minimum(first, second), np.maximum(first, second)
         keep = low != high  # a repeated index is no edge
-        # CSR conversion sorts by (low, high) and adds the ones of repeated sides
-        use = sp.csr_matrix((np.ones(int(keep.sum())), (low[keep], high[keep])), shape=(n, n))
-        use.sum_duplicates()
-        rows = np.repeat(np.arange(n, dtype=np.int64), np.diff(use.indptr))
-        edges = np.stack([rows, use.indices.astype(np.int64)], 1)
-        return edges, use.data.astype(np.int64)
+        keys = np.sort((low * n + high)[keep])
+        del first, second, low, high, keep
+        starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]])) if len(keys) else keys
+        uniq = keys[starts]
+        counts = np.diff(np.append(starts, len(keys)))
+        edges = np.stack([uniq // n, uniq % n], 1) if n else np.zeros((0, 2), np.int64)
+        return edges.astype(np.int64, copy=False), counts.astype(np.int64, copy=False)
 
     @cached_property
     def edges(self) -> np.ndarray:
@@ -242,22 +243,35 @@ class Topology:
 
     @cached_property
     def face_adjacency_edge(self) -> np.ndarray:
-        """Pairs of faces sharing an edge ``(P, 2)`` with ``p[:, 0] < p[:, 1]``."""
-        A = self.face_edge_incidence
-        return _pairs(A @ A.T)
+        """Pairs of faces sharing an edge ``(P, 2)`` with ``p[:, 0] < p[:, 1]``, sorted."""
+        by_edge = self.face_edge_incidence.tocsc()  # the faces of each edge, ascending
+        count = np.diff(by_edge.indptr)
+        m = self.n_faces
+        keys = [np.zeros(0, np.int64)]
+        for size in np.unique(count[count >= 2]).tolist():
+            start = by_edge.indptr[:-1][count == size]
+            group = by_edge.indices[start[:, None] + np.arange(size)].astype(np.int64)
+            a, b = np.triu_indices(size, 1)
+            keys.append((group[:, a] * m + group[:, b]).ravel())
+        keys = np.sort(np.concatenate(keys))
+        keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])] if len(keys) else keys
+        return np.stack([keys // m, keys % m], 1) if m else np.zeros((0, 2), np.int64)
 
     @cached_property
     def face_adjacency_vertex(self) -> sp.csr_matrix:
         """Faces sharing at least one vertex ``(m, m)`` CSR, diagonal included."""
         A = self.vertex_faces
         B = A.T.tocsr() @ A  # CSR times CSR: no (m, m) format conversion
-        B.data[:] = 1.0
         B.sort_indices()
+        if "face_adjacency_edge" not in self.__dict__ and self.n_faces:
+            # B counts the corners two faces share; two or three: they share an edge
+            # (any two corners of a triangle bound one of its sides).  The pairs come
+            # out sorted, as face_adjacency_edge builds them, for free
+            shared = B.data >= 2
+            rows = np.repeat(np.arange(self.n_faces, dtype=np.int64),
+                             np.add.reduceat(shared, B.indptr[:-1], dtype=np.int64))
+            cols = B.indices[shared].astype(np.int64)
+            upper = cols > rows
+            self.__dict__["face_adjacency_edge"] = np.stack([rows[upper], cols[upper]], 1)
+        B.data[:] = 1.0
         return B
-
-
-def _pairs(A: sp.spmatrix) -> np.ndarray:
-    """Upper-triangular nonzero pattern of a square sparse matrix as ``(P, 2)``."""
-    C = sp.triu(A, k=1).tocoo()
-    out = np.stack([C.row, C.col], axis=1).astype(np.int64)
-    return out[np.lexsort((out[:, 1], out[:, 0]))]

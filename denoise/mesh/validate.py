@@ -70,8 +70,8 @@ def as_mesh(V, F, *, allow_empty_faces: bool = False) -> tuple[np.ndarray, np.nd
             raise MeshError(f"F should hold integer indices, dtype is {F.dtype}")
     V = np.ascontiguousarray(V, dtype=np.float64)
     F = np.ascontiguousarray(F, dtype=np.int64)
-    bad = ~np.isfinite(V).all(axis=1)
-    if bad.any():
+    if not np.isfinite(V).all():  # one pass over V; rows only to name the first bad one
+        bad = ~np.isfinite(V).all(axis=1)
         i = int(np.flatnonzero(bad)[0])
         raise MeshError(f"{int(bad.sum())} vertices have NaN or infinite coordinates (first: vertex {i})")
     if F.size:

@@ -45,7 +45,7 @@ import scipy.sparse as sp
 
 from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.method.balancing import knight_ruiz
-from carpal_denoise.method.solve import cg
+from carpal_denoise.method.solve import add_product, cg
 from carpal_denoise.registry import Progress
 from carpal_denoise.runtime import release_freed_memory
 
@@ -74,6 +74,19 @@ def face_geometry(U: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray,
     a, b, c = U.take(F[:, 0], axis=0), U.take(F[:, 1], axis=0), U.take(F[:, 2], axis=0)
     X = np.cross(b - a, c - a)
     return _unit(X), 0.5 * np.sqrt(np.einsum("ij,ij->i", X, X)), (a + b + c) / 3.0
+
+
+def _normals_areas(U: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The normals and areas of :func:`face_geometry`, without the centroids."""
+    a = U.take(F[:, 0], axis=0)
+    X = np.cross(U.take(F[:, 1], axis=0) - a, U.take(F[:, 2], axis=0) - a)
+    return _unit(X), 0.5 * np.sqrt(np.einsum("ij,ij->i", X, X))
+
+
+def _patch_sums(B: sp.csr_matrix, X: np.ndarray) -> np.ndarray:
+    """``B @ X`` (the same sums, row by row in the same order), split over threads."""
+    X = np.ascontiguousarray(X, dtype=np.float64)
+    return add_product(B, X, np.zeros((B.shape[0],) + X.shape[1:]))
 
 
 class FaceGraph:
@@ -210,19 +223,21 @@ def _patch_argmin(values: np.ndarray, topology: Topology) -> tuple[np.ndarray, n
     ring = topology.vertex_faces  # sorted rows: the faces around each vertex
     counts = np.diff(ring.indptr)
     used = np.flatnonzero(counts)
+    starts = ring.indptr[used]
     vals = values.take(ring.indices)
     ring_min = np.full(topology.n_vertices, np.inf)
-    ring_min[used] = np.minimum.reduceat(vals, ring.indptr[used])
-    at = np.flatnonzero(vals == np.repeat(ring_min, counts))
-    owner = np.searchsorted(ring.indptr, at, side="right") - 1
-    first = np.ones(len(at), bool)
-    first[1:] = owner[1:] != owner[:-1]  # ascending rows: the first hit is the lowest face
-    ring_arg = np.zeros(topology.n_vertices, np.int64)
-    ring_arg[owner[first]] = ring.indices.take(at[first])
-    corner_min = ring_min.take(topology.F)
-    lowest = corner_min.min(axis=1)
-    pick = np.where(corner_min == lowest[:, None], ring_arg.take(topology.F), np.iinfo(np.int64).max)
-    return lowest, pick.min(axis=1)
+    ring_min[used] = np.minimum.reduceat(vals, starts)
+    none = np.iinfo(ring.indices.dtype).max
+    ring_arg = np.full(topology.n_vertices, none, dtype=ring.indices.dtype)
+    ring_arg[used] = np.minimum.reduceat(
+        np.where(vals == np.repeat(ring_min, counts), ring.indices, none), starts)
+    F = topology.F
+    c0, c1, c2 = (ring_min.take(F[:, k]) for k in range(3))
+    lowest = np.minimum(np.minimum(c0, c1), c2)
+    best = np.full(len(F), none, dtype=ring.indices.dtype)
+    for k, ck in enumerate((c0, c1, c2)):
+        np.minimum(best, np.where(ck == lowest, ring_arg.take(F[:, k]), none), out=best)
+    return lowest, best.astype(np.int64)
 
 
 def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
@@ -244,7 +259,7 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
     """
     B = topology.face_adjacency_vertex
     # one product for the patch sums of a n and of a (column by column the same sums)
-    ST = B @ np.column_stack([areas[:, None] * N, areas])
+    ST = _patch_sums(B, np.column_stack([areas[:, None] * N, areas]))
     S, total = ST[:, :3], ST[:, 3]
     spread = 1.0 - np.divide(np.sqrt(np.einsum("ij,ij->i", S, S)), total, out=np.zeros_like(total),
                              where=total > 0)
@@ -314,10 +329,10 @@ def mean_adjacent_distance(C: np.ndarray, edge_pairs: np.ndarray) -> float:
 
 def _guidance_jumps(V: np.ndarray, F: np.ndarray, topology: Topology, smoothing: int) -> np.ndarray:
     """Angle in degrees between the guidance normals of every edge-adjacent face pair."""
-    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
+    N, area = _normals_areas(np.asarray(V, dtype=np.float64), F)
     B = topology.face_adjacency_vertex
     for _ in range(int(smoothing)):
-        N = _unit(B @ (area[:, None] * N))
+        N = _unit(_patch_sums(B, area[:, None] * N))
     P = topology.face_adjacency_edge
     if len(P) == 0:
         return np.zeros(0)

@@ -126,10 +126,11 @@ def split(mesh: Path, noise: float, preset: str) -> None:
     limit_blas_threads()
     keep_freed_memory()
     try:
-        from carpal_denoise.runtime import no_huge_pages, release_freed_memory
+        from carpal_denoise.runtime import no_huge_pages, one_malloc_arena, release_freed_memory
     except ImportError:  # an older tree
-        no_huge_pages = release_freed_memory = lambda: None  # noqa: E731
+        no_huge_pages = one_malloc_arena = release_freed_memory = lambda: None  # noqa: E731
     no_huge_pages()
+    one_malloc_arena()  # as the CLI
     import importlib
 
     importlib.import_module("carpal_denoise.cli.main")

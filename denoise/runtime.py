@@ -5,8 +5,8 @@ from __future__ import annotations
 import functools
 import os
 
-__all__ = ["keep_freed_memory", "limit_blas_threads", "no_huge_pages", "product_threads",
-           "release_freed_memory"]
+__all__ = ["keep_freed_memory", "limit_blas_threads", "no_huge_pages", "one_malloc_arena",
+           "product_threads", "release_freed_memory"]
 
 #: Environment variable: threads for the large sparse products of ``ours`` (default: up to 2).
 THREADS_ENV = "CARPAL_DENOISE_THREADS"
@@ -38,7 +38,7 @@ def limit_blas_threads() -> int:
 
 
 # glibc mallopt parameters (malloc.h)
-_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD, _M_ARENA_MAX = -1, -2, -3, -8
 
 
 @functools.cache
@@ -75,6 +75,20 @@ def keep_freed_memory() -> bool:
     ok &= mallopt(_M_TRIM_THRESHOLD, 1024 * 1024 * 1024)
     ok &= mallopt(_M_TOP_PAD, 64 * 1024 * 1024)
     return bool(ok)
+
+
+def one_malloc_arena() -> bool:
+    """Let every thread allocate from glibc's main heap; True if set.
+
+    By default each new thread that allocates gets a heap (arena) of its own, and what it
+    frees there can only be reused by threads of that arena: the row blocks of the
+    metrics and the mesh helpers (:func:`~carpal_denoise.mesh.topology.for_blocks`) left
+    memory behind that the method could not reuse, and raised the peak of a 618k run by
+    25 MB.  For a command whose threads only split array work (the CLI); no-op returning
+    False without glibc.
+    """
+    mallopt = getattr(_libc(), "mallopt", None)
+    return bool(mallopt(_M_ARENA_MAX, 1)) if mallopt is not None else False
 
 
 def release_freed_memory() -> bool:

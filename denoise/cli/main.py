@@ -15,7 +15,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from carpal_denoise.mesh.validate import MeshError
-from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads, no_huge_pages, release_freed_memory
+from carpal_denoise.runtime import (
+    keep_freed_memory,
+    limit_blas_threads,
+    no_huge_pages,
+    one_malloc_arena,
+    release_freed_memory,
+)
 
 __all__ = ["main"]
 
@@ -569,6 +575,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     limit_blas_threads()
     keep_freed_memory()  # large arrays reused, not faulted in again (glibc)
     no_huge_pages()  # no stalls on first touching 2 MB pages
+    one_malloc_arena()  # what worker threads free, the next phase reuses
     commands = _plugin_commands()
     parser = build_parser(commands)
     try:

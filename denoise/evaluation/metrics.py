@@ -15,6 +15,7 @@ from carpal_denoise.mesh.topology import (
     _unit,
     face_areas,
     face_normals,
+    for_blocks,
     triangle_quality,
 )
 from carpal_denoise.mesh.validate import MeshError
@@ -161,30 +162,28 @@ def compute_metrics(
     )
 
 
-#: Faces per block of :func:`_face_terms` (its temporaries stay in the cache).
-_BLOCK = 1 << 16
-
-
 def _face_terms(V: np.ndarray | None, U: np.ndarray, F: np.ndarray, *, volume: bool) -> dict:
     """Per-face terms of the metrics, computed in blocks of faces.
 
     Each value is what the whole-array formulas of this module give (every face's terms
     are computed from its own corners only, by the same operations), so the metrics
     reduce these arrays exactly as before; a block's corner coordinates are gathered
-    once and shared by every term.  ``V`` None: the quality alone.
+    once and shared by every term (blocks of
+    :func:`~carpal_denoise.mesh.topology.for_blocks`).  ``V`` None: the quality alone.
     """
     m = len(F)
     keys = ["quality"] + (["angle", "normal_diff", "area"] if V is not None else [])
     keys += ["volume", "volume_clean"] if V is not None and volume else []
     out = {k: np.empty(m) for k in keys}
-    for lo in range(0, m, _BLOCK):
-        f = F[lo:lo + _BLOCK]
-        sl = slice(lo, lo + len(f))
+
+    def block(lo: int, hi: int) -> None:
+        f = F[lo:hi]
+        sl = slice(lo, hi)
         u0, u1, u2 = (np.take(U, f[:, k], axis=0) for k in range(3))
         CU = np.cross(u1 - u0, u2 - u0)  # as _cross(U, F)
         out["quality"][sl] = _corner_quality(u0, u1, u2, CU)
         if V is None:
-            continue
+            return
         v0, v1, v2 = (np.take(V, f[:, k], axis=0) for k in range(3))
         NV, NU = _unit(np.cross(v1 - v0, v2 - v0)), _unit(CU)
         out["angle"][sl] = _angles(NV, NU)
@@ -193,4 +192,6 @@ def _face_terms(V: np.ndarray | None, U: np.ndarray, F: np.ndarray, *, volume: b
         if volume:
             out["volume"][sl] = np.einsum("ij,ij->i", u0, np.cross(u1, u2))
             out["volume_clean"][sl] = np.einsum("ij,ij->i", v0, np.cross(v1, v2))
+
+    for_blocks(m, block)
     return out

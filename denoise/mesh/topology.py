@@ -6,11 +6,14 @@ method, every noise draw and every slider change; coordinates are passed per cal
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+
+from carpal_denoise.runtime import product_threads
 
 __all__ = [
     "Topology",
@@ -21,10 +24,39 @@ __all__ = [
 ]
 
 
+#: Rows per block of the row-wise helpers below (their temporaries stay in the cache).
+BLOCK_ROWS = 1 << 16
+
+
+def for_blocks(count: int, block) -> None:
+    """``block(lo, hi)`` for consecutive row ranges of :data:`BLOCK_ROWS` covering ``count``.
+
+    The ranges run in up to :func:`~carpal_denoise.runtime.product_threads` threads
+    (numpy releases the GIL in array operations); each call must write only its own rows,
+    so the result does not depend on the order or the number of threads.
+    """
+    starts = range(0, count, BLOCK_ROWS)
+    threads = min(product_threads(), len(starts))
+    if threads <= 1:
+        for lo in starts:
+            block(lo, min(lo + BLOCK_ROWS, count))
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="rows") as pool:
+        for job in [pool.submit(block, lo, min(lo + BLOCK_ROWS, count)) for lo in starts]:
+            job.result()
+
+
 def _cross(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unnormalised face normals: ``(v1 - v0) x (v2 - v0)``, twice the area vector."""
-    v0 = np.take(V, F[:, 0], axis=0)
-    return np.cross(np.take(V, F[:, 1], axis=0) - v0, np.take(V, F[:, 2], axis=0) - v0)
+    out = np.empty((len(F), 3))
+
+    def block(lo: int, hi: int) -> None:
+        f = F[lo:hi]
+        v0 = np.take(V, f[:, 0], axis=0)
+        out[lo:hi] = np.cross(np.take(V, f[:, 1], axis=0) - v0, np.take(V, f[:, 2], axis=0) - v0)
+
+    for_blocks(len(F), block)
+    return out
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
@@ -217,7 +249,14 @@ class Topology:
         E = self.edges
         if len(E) == 0:
             return 0.0
-        return float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+        length = np.empty(len(E))
+
+        def block(lo: int, hi: int) -> None:
+            e = E[lo:hi]
+            length[lo:hi] = np.linalg.norm(np.take(V, e[:, 0], axis=0) - np.take(V, e[:, 1], axis=0), axis=1)
+
+        for_blocks(len(E), block)
+        return float(length.mean())
 
     # ----------------------------------------------------------- face graph
     @cached_property

@@ -43,7 +43,7 @@ from collections.abc import Generator
 import numpy as np
 import scipy.sparse as sp
 
-from carpal_denoise.mesh.topology import Topology
+from carpal_denoise.mesh.topology import Topology, _cross
 from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import add_product, cg
 from carpal_denoise.registry import Progress
@@ -78,8 +78,7 @@ def face_geometry(U: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray,
 
 def _normals_areas(U: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The normals and areas of :func:`face_geometry`, without the centroids."""
-    a = U.take(F[:, 0], axis=0)
-    X = np.cross(U.take(F[:, 1], axis=0) - a, U.take(F[:, 2], axis=0) - a)
+    X = _cross(U, F)  # the same products, in blocks over threads
     return _unit(X), 0.5 * np.sqrt(np.einsum("ij,ij->i", X, X))
 
 

@@ -12,6 +12,7 @@ import scipy.sparse as sp
 from conftest import cube, icosphere
 
 from carpal_denoise.evaluation import metrics
+from carpal_denoise.mesh import topology
 from carpal_denoise.evaluation.metrics import compute_metrics
 from carpal_denoise.evaluation.noise import add_noise
 from carpal_denoise.mesh.io import default_mesh_path, read_mesh, sharp_mesh_path
@@ -174,7 +175,7 @@ def whole_array_metrics(V, U, F, closed):
 
 @pytest.mark.parametrize("block", [7, 64, 1 << 16])
 def test_blocked_metrics_equal_the_whole_array_formulas(monkeypatch, block):
-    monkeypatch.setattr(metrics, "_BLOCK", block)
+    monkeypatch.setattr(topology, "BLOCK_ROWS", block)
     for name, V, F in meshes():
         topo = Topology(F, len(V))
         closed = bool(np.all(topo.edge_face_count == 2))
@@ -207,10 +208,12 @@ def test_run_timings_prints_every_phase(tmp_path):
 def test_runtime_memory_settings_are_accepted():
     from carpal_denoise.runtime import keep_freed_memory, release_freed_memory
 
-    code = ("import numpy as np; from carpal_denoise.runtime import no_huge_pages; "
-            "from numpy._core import multiarray as m; no_huge_pages(); print(m._get_madvise_hugepage())")
+    code = ("import numpy as np; from carpal_denoise.runtime import no_huge_pages, one_malloc_arena; "
+            "from numpy._core import multiarray as m; no_huge_pages(); "
+            "print(m._get_madvise_hugepage(), one_malloc_arena())")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
-    assert proc.returncode == 0 and proc.stdout.strip() == "False", proc.stderr
+    want = "False True" if sys.platform.startswith("linux") else "False False"
+    assert proc.returncode == 0 and proc.stdout.strip() == want, proc.stderr
     assert isinstance(release_freed_memory(), bool)
     if sys.platform.startswith("linux"):
         assert keep_freed_memory()

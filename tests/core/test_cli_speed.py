@@ -12,9 +12,9 @@ import scipy.sparse as sp
 from conftest import cube, icosphere
 
 from carpal_denoise.evaluation import metrics
-from carpal_denoise.mesh import topology
 from carpal_denoise.evaluation.metrics import compute_metrics
 from carpal_denoise.evaluation.noise import add_noise
+from carpal_denoise.mesh import topology
 from carpal_denoise.mesh.io import default_mesh_path, read_mesh, sharp_mesh_path
 from carpal_denoise.mesh.topology import Topology, _cross, _unit, triangle_quality, vertex_normals
 from carpal_denoise.method import normals

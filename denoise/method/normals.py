@@ -43,7 +43,7 @@ from collections.abc import Generator
 import numpy as np
 import scipy.sparse as sp
 
-from carpal_denoise.mesh.topology import Topology, _cross
+from carpal_denoise.mesh.topology import Topology, _cross, for_blocks
 from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import add_product, cg
 from carpal_denoise.registry import Progress
@@ -65,8 +65,16 @@ FACE_RANGES = {
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
-    n = np.sqrt(np.einsum("ij,ij->i", X, X))
-    return np.divide(X, n[:, None], out=np.zeros_like(X), where=n[:, None] > 0)
+    """Rows scaled to unit length (zero rows stay zero), in row blocks over threads."""
+    out = np.zeros_like(X)
+
+    def block(lo: int, hi: int) -> None:
+        x = X[lo:hi]
+        n = np.sqrt(np.einsum("ij,ij->i", x, x))
+        np.divide(x, n[:, None], out=out[lo:hi], where=n[:, None] > 0)
+
+    for_blocks(len(X), block)
+    return out
 
 
 def face_geometry(U: np.ndarray, F: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

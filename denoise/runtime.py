@@ -110,7 +110,7 @@ def no_huge_pages() -> bool:
     first touch of each 2 MB page stalls: on the 2-core test VM a fresh 1 GB array took
     0.2-11.8 s to fill with huge pages and 0.4 s without, and a 618k ``ours`` run spent
     1-7 s of system time in faults, against 0.3 s without (its user time changed by
-    less than the noise, docs in ``benchmarks/bench_cli.py``).
+    less than the noise between runs).
     """
     try:
         from numpy._core import multiarray

@@ -6,11 +6,14 @@ method, every noise draw and every slider change; coordinates are passed per cal
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
+
+from carpal_denoise.runtime import product_threads
 
 __all__ = [
     "Topology",
@@ -21,10 +24,39 @@ __all__ = [
 ]
 
 
+#: Rows per block of the row-wise helpers below (their temporaries stay in the cache).
+BLOCK_ROWS = 1 << 16
+
+
+def for_blocks(count: int, block) -> None:
+    """``block(lo, hi)`` for consecutive row ranges of :data:`BLOCK_ROWS` covering ``count``.
+
+    The ranges run in up to :func:`~carpal_denoise.runtime.product_threads` threads
+    (numpy releases the GIL in array operations); each call must write only its own rows,
+    so the result does not depend on the order or the number of threads.
+    """
+    starts = range(0, count, BLOCK_ROWS)
+    threads = min(product_threads(), len(starts))
+    if threads <= 1:
+        for lo in starts:
+            block(lo, min(lo + BLOCK_ROWS, count))
+        return
+    with ThreadPoolExecutor(threads, thread_name_prefix="rows") as pool:
+        for job in [pool.submit(block, lo, min(lo + BLOCK_ROWS, count)) for lo in starts]:
+            job.result()
+
+
 def _cross(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     """Unnormalised face normals: ``(v1 - v0) x (v2 - v0)``, twice the area vector."""
-    v0 = np.take(V, F[:, 0], axis=0)
-    return np.cross(np.take(V, F[:, 1], axis=0) - v0, np.take(V, F[:, 2], axis=0) - v0)
+    out = np.empty((len(F), 3))
+
+    def block(lo: int, hi: int) -> None:
+        f = F[lo:hi]
+        v0 = np.take(V, f[:, 0], axis=0)
+        out[lo:hi] = np.cross(np.take(V, f[:, 1], axis=0) - v0, np.take(V, f[:, 2], axis=0) - v0)
+
+    for_blocks(len(F), block)
+    return out
 
 
 def _unit(X: np.ndarray) -> np.ndarray:
@@ -50,9 +82,11 @@ def vertex_normals(V: np.ndarray, F: np.ndarray) -> np.ndarray:
     vertices (and vertices whose face normals cancel) get the zero vector.
     """
     C = _cross(V, F)
-    N = np.zeros_like(V)
-    for k in range(3):
-        np.add.at(N, F[:, k], C)
+    corners = F.T.ravel()  # corner 0 of every face, then corner 1, then corner 2
+    N = np.empty((len(V), 3))
+    for d in range(3):
+        # bincount adds in input order: the sums of ``np.add.at`` over the corners in turn
+        N[:, d] = np.bincount(corners, weights=np.tile(C[:, d], 3), minlength=len(V))
     return _unit(N)
 
 
@@ -62,10 +96,16 @@ def triangle_quality(V: np.ndarray, F: np.ndarray, *, cross: np.ndarray | None =
     Faces with zero area or a zero-length edge get ``inf``.  ``cross``: the faces' area
     vectors ``(v1 - v0) x (v2 - v0)`` if already computed.
     """
-    a = np.linalg.norm(V[F[:, 1]] - V[F[:, 2]], axis=1)
-    b = np.linalg.norm(V[F[:, 2]] - V[F[:, 0]], axis=1)
-    c = np.linalg.norm(V[F[:, 0]] - V[F[:, 1]], axis=1)
-    area4 = 2.0 * np.linalg.norm(_cross(V, F) if cross is None else cross, axis=1)  # 4 * area
+    corners = [np.take(V, F[:, k], axis=0) for k in range(3)]
+    return _corner_quality(*corners, _cross(V, F) if cross is None else cross)
+
+
+def _corner_quality(p0: np.ndarray, p1: np.ndarray, p2: np.ndarray, cross: np.ndarray) -> np.ndarray:
+    """:func:`triangle_quality` of the faces with corners ``p0, p1, p2`` and area vectors ``cross``."""
+    a = np.linalg.norm(p1 - p2, axis=1)
+    b = np.linalg.norm(p2 - p0, axis=1)
+    c = np.linalg.norm(p0 - p1, axis=1)
+    area4 = 2.0 * np.linalg.norm(cross, axis=1)  # 4 * area
     shortest = np.minimum(np.minimum(a, b), c)
     with np.errstate(divide="ignore", invalid="ignore"):
         q = (a * b * c) / area4 / shortest
@@ -111,36 +151,43 @@ class Topology:
 
     # ----------------------------------------------------------------- edges
     @cached_property
-    def _half_edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Undirected edges (sorted pairs), the edge of each face side and use counts."""
-        F = self.F
-        first = np.concatenate([F[:, 0], F[:, 1], F[:, 2]])
-        second = np.concatenate([F[:, 1], F[:, 2], F[:, 0]])
+    def _edge_table(self) -> tuple[np.ndarray, np.ndarray]:
+        """Undirected edges (sorted pairs) and how many face sides use each."""
+        F, n = self.F, self.n_vertices
+        first = F.T.ravel()  # sides (0,1), (1,2), (2,0) of every face, side by side
+        second = F[:, [1, 2, 0]].T.ravel()
         low, high = np.minimum(first, second), np.maximum(first, second)
         keep = low != high  # a repeated index is no edge
-        key = low * self.n_vertices + high
-        key = np.where(keep, key, -1)
-        uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-        valid = uniq >= 0
-        offset = int((~valid).sum())
-        edges = np.stack([uniq[valid] // self.n_vertices, uniq[valid] % self.n_vertices], 1)
-        side_edge = inverse.reshape(-1) - offset  # -1 for sides that are no edge
-        return edges.astype(np.int64), side_edge.reshape(3, -1).T.copy(), counts[valid]
+        keys = np.sort((low * n + high)[keep])
+        del first, second, low, high, keep
+        starts = np.flatnonzero(np.concatenate([[True], keys[1:] != keys[:-1]])) if len(keys) else keys
+        uniq = keys[starts]
+        counts = np.diff(np.append(starts, len(keys)))
+        edges = np.stack([uniq // n, uniq % n], 1) if n else np.zeros((0, 2), np.int64)
+        return edges.astype(np.int64, copy=False), counts.astype(np.int64, copy=False)
 
     @cached_property
     def edges(self) -> np.ndarray:
         """Undirected edges ``(E, 2)`` with ``edges[:, 0] < edges[:, 1]``, sorted."""
-        return self._half_edges[0]
+        return self._edge_table[0]
 
     @cached_property
     def face_edges(self) -> np.ndarray:
         """Edge index of each face side ``(m, 3)``: sides (0,1), (1,2), (2,0); -1 if degenerate."""
-        return self._half_edges[1]
+        F = self.F
+        first, second = F.T.ravel(), F[:, [1, 2, 0]].T.ravel()
+        keep = first != second
+        side = np.full(len(first), -1, np.int64)
+        if keep.any():
+            # the adjacency stores each edge's index at both of its ends
+            found = self.adjacency[first[keep], second[keep]]
+            side[keep] = np.asarray(found, dtype=np.int64).ravel()
+        return side.reshape(3, -1).T.copy()
 
     @cached_property
     def edge_face_count(self) -> np.ndarray:
         """Number of faces using each edge ``(E,)``: 1 boundary, 2 manifold, >2 non-manifold."""
-        return self._half_edges[2]
+        return self._edge_table[1]
 
     @cached_property
     def boundary_vertices(self) -> np.ndarray:
@@ -202,7 +249,14 @@ class Topology:
         E = self.edges
         if len(E) == 0:
             return 0.0
-        return float(np.linalg.norm(V[E[:, 0]] - V[E[:, 1]], axis=1).mean())
+        length = np.empty(len(E))
+
+        def block(lo: int, hi: int) -> None:
+            e = E[lo:hi]
+            length[lo:hi] = np.linalg.norm(np.take(V, e[:, 0], axis=0) - np.take(V, e[:, 1], axis=0), axis=1)
+
+        for_blocks(len(E), block)
+        return float(length.mean())
 
     # ----------------------------------------------------------- face graph
     @cached_property
@@ -228,22 +282,35 @@ class Topology:
 
     @cached_property
     def face_adjacency_edge(self) -> np.ndarray:
-        """Pairs of faces sharing an edge ``(P, 2)`` with ``p[:, 0] < p[:, 1]``."""
-        A = self.face_edge_incidence
-        return _pairs(A @ A.T)
+        """Pairs of faces sharing an edge ``(P, 2)`` with ``p[:, 0] < p[:, 1]``, sorted."""
+        by_edge = self.face_edge_incidence.tocsc()  # the faces of each edge, ascending
+        count = np.diff(by_edge.indptr)
+        m = self.n_faces
+        keys = [np.zeros(0, np.int64)]
+        for size in np.unique(count[count >= 2]).tolist():
+            start = by_edge.indptr[:-1][count == size]
+            group = by_edge.indices[start[:, None] + np.arange(size)].astype(np.int64)
+            a, b = np.triu_indices(size, 1)
+            keys.append((group[:, a] * m + group[:, b]).ravel())
+        keys = np.sort(np.concatenate(keys))
+        keys = keys[np.concatenate([[True], keys[1:] != keys[:-1]])] if len(keys) else keys
+        return np.stack([keys // m, keys % m], 1) if m else np.zeros((0, 2), np.int64)
 
     @cached_property
     def face_adjacency_vertex(self) -> sp.csr_matrix:
         """Faces sharing at least one vertex ``(m, m)`` CSR, diagonal included."""
         A = self.vertex_faces
-        B = (A.T @ A).tocsr()
-        B.data[:] = 1.0
+        B = A.T.tocsr() @ A  # CSR times CSR: no (m, m) format conversion
         B.sort_indices()
+        if "face_adjacency_edge" not in self.__dict__ and self.n_faces:
+            # B counts the corners two faces share; two or three: they share an edge
+            # (any two corners of a triangle bound one of its sides).  The pairs come
+            # out sorted, as face_adjacency_edge builds them, for free
+            shared = B.data >= 2
+            rows = np.repeat(np.arange(self.n_faces, dtype=np.int64),
+                             np.add.reduceat(shared, B.indptr[:-1], dtype=np.int64))
+            cols = B.indices[shared].astype(np.int64)
+            upper = cols > rows
+            self.__dict__["face_adjacency_edge"] = np.stack([rows[upper], cols[upper]], 1)
+        B.data[:] = 1.0
         return B
-
-
-def _pairs(A: sp.spmatrix) -> np.ndarray:
-    """Upper-triangular nonzero pattern of a square sparse matrix as ``(P, 2)``."""
-    C = sp.triu(A, k=1).tocoo()
-    out = np.stack([C.row, C.col], axis=1).astype(np.int64)
-    return out[np.lexsort((out[:, 1], out[:, 0]))]

@@ -119,10 +119,11 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(sys.argv[1:] if argv is None else list(argv))
     os.environ.setdefault("VTK_SILENCE_GET_VOID_POINTER_WARNINGS", "1")
     from carpal_denoise.mesh.validate import MeshError
-    from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads
+    from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads, no_huge_pages
 
     limit_blas_threads()  # the same reduction order as `carpal-denoise run`
     keep_freed_memory()  # as `carpal-denoise run`: large arrays reused, not faulted again
+    no_huge_pages()  # as `carpal-denoise run`: no stalls on first touching 2 MB pages
 
     try:
         options = _options(args, parser)

@@ -73,10 +73,11 @@ def _settings():
 def child(path: str, repeats: int, level: float) -> dict:
     from carpal_denoise import Topology, add_noise, compute_metrics, get_method
     from carpal_denoise.mesh.io import read_mesh
-    from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads
+    from carpal_denoise.runtime import keep_freed_memory, limit_blas_threads, no_huge_pages
 
     limit_blas_threads()
     keep_freed_memory()  # as the CLI and the viewer do
+    no_huge_pages()
     V, F = read_mesh(path)
     N = add_noise(V, F, level, model="normal", seed=0)
     topo = Topology(F, len(V))

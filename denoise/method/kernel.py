@@ -29,6 +29,7 @@ Coordinates are passed per call, so a slider change re-runs without rebuilding i
 from __future__ import annotations
 
 import functools
+from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
@@ -140,8 +141,11 @@ class KernelGraph:
         local[self.active] = np.arange(n)
         E = local[topology.edges] if len(topology.edges) else np.zeros((0, 2), np.int64)
         if self.reorder and len(E):
-            E = np.sort(E, axis=1)
-            E = E[np.argsort(E[:, 0] * n + E[:, 1])]
+            # sorted by (smaller end, larger end): one sort of the int64 keys
+            lo, hi = np.minimum(E[:, 0], E[:, 1]), np.maximum(E[:, 0], E[:, 1])
+            keys = lo * n + hi
+            keys.sort()
+            E = np.stack(np.divmod(keys, n), axis=1)
         self.edges = E
         n_edges = len(E)
         self.n_edges = n_edges
@@ -176,16 +180,20 @@ class KernelGraph:
         self.e1 = np.ascontiguousarray(E[:, 1], dtype=np.intp)
         yield
 
-        # 1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17);
-        # block (k, m): row r holds the r-th neighbour's edge of each of the m vertices
-        self._rings: list[tuple[np.ndarray, np.ndarray]] = []
-        off = self.source != n_edges
+    @cached_property
+    def _rings(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17), built
+        on first use: block ``(k, m)``, row ``r`` holds the ``r``-th neighbour's edge of
+        each of the ``m`` vertices of valence ``k``."""
+        off = self.source != self.n_edges
         ring_src = self.source[off]
-        ring_ptr = self.indptr[:-1].astype(np.int64) - np.arange(n)  # diagonal removed
+        ring_ptr = self.indptr[:-1].astype(np.int64) - np.arange(self.n)  # diagonal removed
+        rings = []
         for k in np.unique(self.valence):
             verts = np.flatnonzero(self.valence == k)
             pos = np.arange(k)[:, None] + ring_ptr[verts]
-            self._rings.append((verts, ring_src[pos]))
+            rings.append((verts, ring_src[pos]))
+        return rings
 
     # ------------------------------------------------------------ construction
     @classmethod

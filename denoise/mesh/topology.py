@@ -299,8 +299,44 @@ class Topology:
     @cached_property
     def face_adjacency_vertex(self) -> sp.csr_matrix:
         """Faces sharing at least one vertex ``(m, m)`` CSR, diagonal included."""
+        gen = self.face_adjacency_vertex_steps()
+        while True:
+            try:
+                next(gen)
+            except StopIteration as stop:
+                return stop.value
+
+    #: Faces per row block of :meth:`face_adjacency_vertex_steps`.
+    FACE_BLOCK = 1 << 19
+
+    def face_adjacency_vertex_steps(self):
+        """Build :attr:`face_adjacency_vertex` in row blocks of :attr:`FACE_BLOCK` faces, a
+        generator that yields ``None`` between them; returns the matrix (and caches it).
+
+        Every row of the product is summed alone, so the blocks give the same matrix as
+        one product.
+        """
+        if "face_adjacency_vertex" in self.__dict__:
+            return self.__dict__["face_adjacency_vertex"]
         A = self.vertex_faces
-        B = A.T.tocsr() @ A  # CSR times CSR: no (m, m) format conversion
+        yield
+        At = A.T.tocsr()
+        yield
+        blocks = []
+        for lo in range(0, max(self.n_faces, 1), self.FACE_BLOCK):
+            blocks.append(At[lo:lo + self.FACE_BLOCK] @ A)  # CSR times CSR
+            yield
+        if len(blocks) == 1:
+            B = blocks[0]
+        else:  # the blocks' rows one after the other (no format checks or conversions)
+            starts = np.cumsum([0] + [b.nnz for b in blocks[:-1]])
+            indptr = np.concatenate([blocks[0].indptr[:1]]
+                                    + [b.indptr[1:] + start for b, start in zip(blocks, starts, strict=True)])
+            B = sp.csr_matrix((np.concatenate([b.data for b in blocks]),
+                               np.concatenate([b.indices for b in blocks]), indptr),
+                              shape=(self.n_faces, self.n_faces))
+        del blocks
+        yield
         B.sort_indices()
         if "face_adjacency_edge" not in self.__dict__ and self.n_faces:
             # B counts the corners two faces share; two or three: they share an edge
@@ -313,4 +349,5 @@ class Topology:
             upper = cols > rows
             self.__dict__["face_adjacency_edge"] = np.stack([rows[upper], cols[upper]], 1)
         B.data[:] = 1.0
+        self.__dict__["face_adjacency_vertex"] = B
         return B

@@ -55,7 +55,7 @@ from carpal_denoise.method.normals import (
     FACE_RANGES,
     auto_steps,
     face_filter_steps,
-    use_face_scheme,
+    use_face_scheme_steps,
 )
 from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
 from carpal_denoise.registry import Method, Param, Progress, drain, estimates_wanted
@@ -398,7 +398,13 @@ class OursSolver:
         V = np.asarray(V, dtype=np.float64)
         if V.shape != (self.topology.n_vertices, 3):
             raise MeshError(f"V should have shape ({self.topology.n_vertices}, 3), shape is {V.shape}")
-        if p["scheme"] != "vertices" and use_face_scheme(V, self.topology, p):
+        # times of the last yield and of the last estimate yielded, shared with _throttle
+        clock = [time.perf_counter()] * 2
+        # this run owns the work buffers now; an older generator of this solver that is
+        # resumed later stops with an error (_throttle) instead of sharing them
+        run = self._run = object()
+        if p["scheme"] != "vertices" and (yield from self._throttle(
+                use_face_scheme_steps(V, self.topology, p), clock, 0.0, "crease detector", run)):
             if p["scheme"] == "auto":  # method/normals.py: both schemes, one is kept
                 return (yield from auto_steps(self, V, params))
             return (yield from face_filter_steps(self.topology, V, p))
@@ -407,11 +413,6 @@ class OursSolver:
         if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:
             yield Progress(1.0, "no edges: nothing to do", 0)
             return out, {"iterations": 0, "records": records}
-        # times of the last yield and of the last estimate yielded, shared with _throttle
-        clock = [time.perf_counter()] * 2
-        # this run owns the work buffers now; an older generator of this solver that is
-        # resumed later stops with an error (_throttle) instead of sharing them
-        run = self._run = object()
         g = yield from self._throttle(
             KernelGraph.for_topology_steps(self.topology, reorder=True), clock, 0.0, "setup",
             run)

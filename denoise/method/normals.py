@@ -51,7 +51,8 @@ from carpal_denoise.runtime import release_freed_memory
 
 __all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "auto_choice", "auto_steps", "crease_score",
            "face_filter_steps", "facing_share", "feature_share", "filter_face_normals",
-           "guidance_normals", "residual_correlation", "use_face_scheme", "vertex_update"]
+           "guidance_normals", "residual_correlation", "use_face_scheme", "use_face_scheme_steps",
+           "vertex_update"]
 
 FACE_GRAPHS = {
     "vertex": "faces sharing a vertex (the vertex ring of a face)",
@@ -264,16 +265,24 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
     flattest one lies to one side and makes the filtered normals step); next to a
     crease the own patch straddles it and spreads much more.
     """
-    B = topology.face_adjacency_vertex
+    return _drain(guidance_normals_steps(N, areas, topology, ratio=ratio))
+
+
+def guidance_normals_steps(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
+                           ratio: float | None = None) -> Generator:
+    """:func:`guidance_normals` as a generator that yields ``None`` between its phases."""
+    B = yield from topology.face_adjacency_vertex_steps()
     # one product for the patch sums of a n and of a (column by column the same sums)
     ST = _patch_sums(B, np.column_stack([areas[:, None] * N, areas]))
     S, total = ST[:, :3], ST[:, 3]
     spread = 1.0 - np.divide(np.sqrt(np.einsum("ij,ij->i", S, S)), total, out=np.zeros_like(total),
                              where=total > 0)
     del ST, total
+    yield
     # the patches containing face i are the patches of the faces in i's own patch
     # (sharing a vertex is symmetric), so the least spread among them is a patch minimum
     lowest, best = _patch_argmin(spread, topology)
+    yield
     if ratio is not None:
         own = spread <= float(ratio) * lowest + 1e-12
         best = np.where(own, np.arange(len(best)), best)
@@ -334,17 +343,48 @@ def mean_adjacent_distance(C: np.ndarray, edge_pairs: np.ndarray) -> float:
     return value if value > 0 else 1.0
 
 
+def _drain(gen: Generator):
+    """Run a generator to its end; its return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            return stop.value
+
+
+def _labelled(gen: Generator, label: str) -> Generator:
+    """Run ``gen``, yielding ``label`` for each of its items and once at its end; returns
+    its return value."""
+    while True:
+        try:
+            next(gen)
+        except StopIteration as stop:
+            yield label
+            return stop.value
+        yield label
+
+
 def _guidance_jumps(V: np.ndarray, F: np.ndarray, topology: Topology, smoothing: int) -> np.ndarray:
     """Angle in degrees between the guidance normals of every edge-adjacent face pair."""
+    return _drain(_guidance_jumps_steps(V, F, topology, smoothing))
+
+
+def _guidance_jumps_steps(V, F, topology: Topology, smoothing: int) -> Generator:
+    """:func:`_guidance_jumps` as a generator that yields a label between its phases."""
     N, area = _normals_areas(np.asarray(V, dtype=np.float64), F)
-    B = topology.face_adjacency_vertex
+    yield "face normals"
+    B = yield from _labelled(topology.face_adjacency_vertex_steps(), "face rings")
     for _ in range(int(smoothing)):
         N = _unit(_patch_sums(B, area[:, None] * N))
+        yield "smoothing"
     P = topology.face_adjacency_edge
     if len(P) == 0:
         return np.zeros(0)
-    G = guidance_normals(N, area, topology)
+    yield "face pairs"
+    G = yield from _labelled(guidance_normals_steps(N, area, topology), "guidance normals")
     cosang = np.einsum("ij,ij->i", G.take(P[:, 0], axis=0), G.take(P[:, 1], axis=0))
+    del G
+    yield "jumps"
     return np.degrees(np.arccos(np.clip(cosang, -1.0, 1.0)))
 
 
@@ -383,7 +423,13 @@ def crease_score(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: flo
     Creases sharper than about ``180 - 2 angle`` degrees of dihedral (those that turn
     the normal by less than about 60 degrees) count as smooth.
     """
-    jumps = _guidance_jumps(V, F, topology, smoothing)
+    return _drain(crease_score_steps(V, F, topology, angle=angle, smoothing=smoothing))
+
+
+def crease_score_steps(V, F, topology: Topology, *, angle: float = 30.0,
+                       smoothing: int = 2) -> Generator:
+    """:func:`crease_score` as a generator that yields a label between its phases."""
+    jumps = yield from _guidance_jumps_steps(V, F, topology, smoothing)
     if len(jumps) == 0:
         return 0.0, 0.0
     wide = int(np.count_nonzero(jumps > angle))
@@ -425,6 +471,12 @@ def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
     creases; otherwise, with ``feature_detector='score'``, ``'face-normals'`` on a range
     scan (:func:`facing_share` at least ``scan_facing``), else ``'vertices'``.
     """
+    return _drain(auto_choice_steps(V, topology, p))
+
+
+def auto_choice_steps(V: np.ndarray, topology: Topology, p: dict) -> Generator:
+    """:func:`auto_choice` as a generator that yields a label between the phases of the
+    crease detector (none when the decision is remembered); returns the choice."""
     if topology.n_faces == 0:
         return "vertices"
     V = np.ascontiguousarray(V, dtype=np.float64)
@@ -438,14 +490,15 @@ def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
         return last[1]
     before = set(topology.__dict__)
     if p.get("feature_detector", "share") == "score":
-        if crease_score(V, topology.F, topology)[0] >= float(p["feature_score"]):
+        if (yield from crease_score_steps(V, topology.F, topology))[0] >= float(p["feature_score"]):
             choice = "both"
         elif facing_share(V, topology.F, topology) >= float(p["scan_facing"]):
             choice = "face-normals"
         else:
             choice = "vertices"
     else:
-        share = feature_share(V, topology.F, topology)
+        jumps = yield from _guidance_jumps_steps(V, topology.F, topology, 2)
+        share = float(np.mean(jumps > 30.0)) if len(jumps) else 0.0
         choice = "both" if share >= float(p["feature_threshold"]) else "vertices"
     topology.derived["method.normals.choice"] = (key, choice)
     if choice == "vertices":
@@ -462,8 +515,14 @@ def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
     """Whether method ``ours`` runs the face-normal scheme (alone or beside the vertex
     scheme) for these parameters and mesh: ``scheme='face-normals'``, or ``'auto'`` and
     :func:`auto_choice` is not ``'vertices'``."""
+    return _drain(use_face_scheme_steps(V, topology, p))
+
+
+def use_face_scheme_steps(V: np.ndarray, topology: Topology, p: dict) -> Generator:
+    """:func:`use_face_scheme` as a generator that yields a label between the phases of
+    the crease detector; returns the answer."""
     if p["scheme"] == "auto":
-        return auto_choice(V, topology, p) != "vertices"
+        return (yield from auto_choice_steps(V, topology, p)) != "vertices"
     return bool(p["scheme"] == "face-normals")
 
 

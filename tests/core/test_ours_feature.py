@@ -284,14 +284,14 @@ def test_auto_choice_is_kept_per_input_and_frees_the_detector_arrays_on_a_smooth
     assert "face_adjacency_vertex" not in topo.__dict__
     key, choice = topo.derived["method.normals.choice"]
     assert choice == "vertices"
-    score = normals.crease_score
+    score = normals.crease_score_steps
 
     def counted(*args, **kwargs):
         calls.append(1)
-        return score(*args, **kwargs)
+        return (yield from score(*args, **kwargs))
 
     calls = []
-    monkeypatch.setattr(normals, "crease_score", counted)
+    monkeypatch.setattr(normals, "crease_score_steps", counted)
     assert auto_choice(Vn, topo, p) == "vertices"
     assert calls == []  # read back, not recomputed
     # another input is read again

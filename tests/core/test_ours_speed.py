@@ -290,3 +290,28 @@ def test_a_topology_and_what_the_methods_built_from_it_are_freed_together():
     del topo
     gc.collect()
     assert ref() is None
+
+
+def test_the_crease_detector_yields_and_can_be_stopped(monkeypatch):
+    # scheme='auto' reads the noisy input first (the crease detector, about 1.3 s at 618k
+    # vertices on a first run): it yields between its phases like the rest of the run
+    _, N, F = noisy_sphere()
+    monkeypatch.setattr(OursSolver, "yield_seconds", 0.0)
+    m = get_method("ours")
+    topo = Topology(F, len(N))
+    gen = m.steps(N, F, preset="default", topology=topo)
+    first = next(gen)
+    assert first.message.startswith("crease detector")
+    gen.close()  # stopped inside the detector: no decision is remembered
+    assert "method.normals.choice" not in topo.derived
+    messages = []
+    res = m.run(N, F, preset="default", topology=topo, callback=lambda p: messages.append(p.message))
+    detector = [msg for msg in messages if msg.startswith("crease detector")]
+    assert {"crease detector: face normals", "crease detector: smoothing",
+            "crease detector: guidance normals"} <= set(detector)
+    assert topo.derived["method.normals.choice"][1] == "vertices"
+    np.testing.assert_array_equal(res.U, m.run(N, F, preset="default").U)
+    # the remembered decision: a second run does not read the input again
+    messages.clear()
+    m.run(N, F, preset="default", topology=topo, callback=lambda p: messages.append(p.message))
+    assert not any(msg.startswith("crease detector") for msg in messages)

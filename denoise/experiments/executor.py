@@ -206,7 +206,15 @@ class DaskRunner:
         return () if self._done is None else self._done
 
     def lost(self, exc: BaseException) -> bool:
-        """True when ``exc`` means the scheduler is gone (not a failing run)."""
+        """True when ``exc`` means the scheduler is gone (not a failing run).
+
+        A closed connection to the scheduler can reach a result before the client's
+        status changes (a timing race): that counts as lost too.
+        """
+        from distributed.comm.core import CommClosedError
+
+        if isinstance(exc, CommClosedError) and not self._closing:
+            return True
         return self.client.status not in ("running", "connecting") or (
             isinstance(exc, cf.CancelledError) and not self._closing and
             "scheduler-connection-lost" in str(exc))

@@ -57,7 +57,8 @@ BEFORE_OVERRIDES = {"motion_tol": None, "kernel_tol": None, "sinkhorn_tol": 1e-1
 #: the position-normal kernel rebuilt in every round and a balancing to 1e-4 without
 #: exact row sums (the new code with these values: the same up to rounding in CG).
 PREVIOUS_OVERRIDES = {"motion_tol": 0.01, "kernel_tol": 0.3, "sinkhorn_tol": 1e-4,
-                      "kernel": "position-normal", "kernel_rounds": None, "exact_rows": False}
+                      "kernel": "position-normal", "kernel_rounds": None, "exact_rows": False,
+                      "balancing": "knight-ruiz"}
 
 
 #: ``default`` as the second round left it (commit 2785265): Knight--Ruiz balancing.

@@ -172,11 +172,7 @@ def _knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum, work
     y, Z, p, tmp, w = (_buffer(work, f"kr_{name}", n) for name in ("y", "z", "p", "tmp", "w"))
 
     def true_residual():
-        # v = x (K x) and rk = 1 - v on the live rows from a product with K
-        Kx.fill(0.0)
-        add_product(K, x, Kx)
-        np.multiply(x, Kx, out=v)
-        return _residual_of(v, rk, dead)
+        return _balance_residual(K, x, Kx, v, rk, dead)
 
     res = true_residual()
     matvecs = 1 if rowsum is not None else 2
@@ -284,6 +280,15 @@ def _knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum, work
     return x, BalanceInfo(it, matvecs, res, res <= tol, zero_rows)
 
 
+def _balance_residual(K, x, Kx, v, r, dead) -> float:
+    """One product with ``K``: ``Kx = K x``, ``v = x (K x)`` and ``r = 1 - v`` on the live
+    rows (in the given buffers); returns ``max |r|``."""
+    Kx.fill(0.0)
+    add_product(K, x, Kx)
+    np.multiply(x, Kx, out=v)
+    return _residual_of(v, r, dead)
+
+
 def _residual_of(v, r, dead):
     """``r = 1 - v`` with 0 on the rows ``dead`` (in place); returns ``max |r|``."""
     np.subtract(1.0, v, out=r)
@@ -342,11 +347,7 @@ def _sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum, work=None):
     flat = _buffer(work, "kr_mask", n, bool)  # rows with x (K x) = 0: x = 0 there
 
     def product():
-        # v = x (K x) and r = 1 - v on the live rows
-        Kx.fill(0.0)
-        add_product(K, x, Kx)
-        np.multiply(x, Kx, out=v)
-        return _residual_of(v, r, dead)
+        return _balance_residual(K, x, Kx, v, r, dead)
 
     res = product()
     matvecs = 2 if rowsum is None else 1

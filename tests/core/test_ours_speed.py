@@ -155,16 +155,9 @@ def test_progress_carries_intermediate_estimates(monkeypatch):
     _, N, F = noisy_sphere(sub=2)
     monkeypatch.setattr(OursSolver, "estimate_seconds", 0.0)
     m = get_method("ours")
-    gen = m.steps(N, F, preset="paper", outer_iterations=3)
-    estimates = {}
-    while True:
-        try:
-            p = next(gen)
-        except StopIteration as stop:
-            res = stop.value
-            break
-        if p.estimate is not None and p.iteration is not None:
-            estimates[p.iteration] = p.estimate
+    shown, res = _collect(m.steps(N, F, preset="paper", outer_iterations=3))
+    estimates = {p.iteration: p.estimate for p in shown
+                 if p.estimate is not None and p.iteration is not None}
     assert sorted(estimates) == [1, 2]  # not after the last iteration: the result follows
     for k, U in estimates.items():
         np.testing.assert_array_equal(U, m.run(N, F, preset="paper", outer_iterations=k).U)
@@ -182,15 +175,10 @@ def test_estimates_come_from_inside_an_outer_iteration_too(monkeypatch):
     monkeypatch.setattr(OursSolver, "yield_seconds", 0.0)
     m = get_method("ours")
     inner, ends = [], []
-    gen = m.steps(N, F, preset="default", scheme="vertices")
-    while True:
-        try:
-            p = next(gen)
-        except StopIteration as stop:
-            res = stop.value
-            break
-        if p.estimate is not None:
-            (ends if p.iteration is not None else inner).append((p.message, p.estimate, p.estimate.copy()))
+    shown, res = _collect(m.steps(N, F, preset="default", scheme="vertices"),
+                          keep=lambda p: p.estimate.copy())
+    for p, kept in shown:
+        (ends if p.iteration is not None else inner).append((p.message, p.estimate, kept))
     assert any("CG it" in msg for msg, _, _ in inner)
     assert any("CG it" not in msg for msg, _, _ in inner)  # kernel build and balancing
     for _, U, kept in inner + ends:
@@ -203,6 +191,21 @@ def test_estimates_come_from_inside_an_outer_iteration_too(monkeypatch):
     assert any(min(np.abs(U - E).max() for E in end_surfaces) > 0 for U in cg)
     # the same result as without estimates
     np.testing.assert_array_equal(res.U, m.run(N, F, preset="default", scheme="vertices").U)
+
+
+def _collect(gen, keep=None):
+    """The items a generator yields and its return value; with ``keep``, only the items
+    carrying an estimate, each as ``(item, keep(item))``."""
+    items = []
+    while True:
+        try:
+            p = next(gen)
+        except StopIteration as stop:
+            return items, stop.value
+        if keep is None:
+            items.append(p)
+        elif p.estimate is not None:
+            items.append((p, keep(p)))
 
 
 def _progress(m, N, F):

@@ -203,7 +203,8 @@ def test_run_timings_prints_every_phase(tmp_path):
     walls = [float(line.rsplit(None, 4)[1]) for line in lines[1:-1]]
     # the total is the sum of the unrounded phases; each printed value is rounded to 0.01
     rounding = 0.005 * (len(walls) + 1) + 1e-9
-    assert all(w >= 0 for w in walls) and float(lines[-1].split()[1]) == pytest.approx(sum(walls), abs=rounding)
+    assert all(w >= 0 for w in walls)
+    assert float(lines[-1].split()[1]) == pytest.approx(sum(walls), abs=rounding)
     assert out.exists() and proc.stdout == ""
 
 

@@ -308,9 +308,11 @@ class OursSolver:
     #: (between the balancing and the solve, and between CG iterations).
     yield_seconds = 0.05
 
-    #: Least seconds between two intermediate estimates (``Progress.estimate``, given
-    #: at the end of an outer iteration, never after the last one).
-    estimate_seconds = 0.1
+    #: Least seconds between two intermediate estimates (``Progress.estimate``, given at
+    #: the first chance once due, never after the last outer iteration).  With the work
+    #: between two chances (up to about 70 ms at 618k vertices) they come at most about
+    #: 0.15 s apart.
+    estimate_seconds = 0.08
 
     def __init__(self, F=None, n_vertices: int | None = None, *, topology: Topology | None = None):
         if topology is None:
@@ -431,8 +433,16 @@ class OursSolver:
 
         def estimate_of(cur):
             # a new array in mesh order from the system's rows
-            out = V.copy()
-            out[g.active] = cur if shift is None else cur + shift
+            if g.identity:
+                out = cur.copy()
+            elif g.inverse is not None:  # every vertex in the system: one gather
+                out = np.take(cur, g.inverse, axis=0)
+            else:
+                out = V.copy()
+                out[g.active] = cur if shift is None else cur + shift
+                return out
+            if shift is not None:
+                out += shift
             return out
         x_prev = None
         # warm start (warm_start=True): the first kernel depends only on the input and
@@ -610,14 +620,16 @@ class OursSolver:
             except StopIteration as stop:
                 return stop.value
             now = time.perf_counter()
-            if now - clock[0] >= self.yield_seconds:
+            # an estimate that is due is given at once, whenever the last yield was
+            due = (current is not None and now - clock[1] >= self.estimate_seconds
+                   and estimates_wanted())
+            if due or now - clock[0] >= self.yield_seconds:
                 clock[0] = now
                 msg = where if label is None else f"{where}: {label}"
                 if isinstance(label, int):
                     msg = f"{where} {label}"
                 estimate = None
-                if (current is not None and now - clock[1] >= self.estimate_seconds
-                        and estimates_wanted()):
+                if due:
                     clock[1] = now
                     estimate = current()
                 yield Progress(fraction, msg, None, estimate)

@@ -181,6 +181,16 @@ class KernelGraph:
         yield
 
     @cached_property
+    def inverse(self) -> np.ndarray:
+        """For a graph with every vertex active: the row of each mesh vertex, so that
+        ``U_rows.take(inverse, axis=0)`` is in mesh order (``None`` otherwise)."""
+        if not self.all_active:
+            return None
+        inv = np.empty(self.n, dtype=np.intp)
+        inv[self.active] = np.arange(self.n)
+        return inv
+
+    @cached_property
     def _rings(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """1-ring edge ids grouped by valence, for the per-vertex median (Eq. 17), built
         on first use: block ``(k, m)``, row ``r`` holds the ``r``-th neighbour's edge of

@@ -24,6 +24,7 @@ import numpy as np
 from scipy.linalg.blas import daxpy
 
 from carpal_denoise.method.solve import Workspace, _buffer, add_product
+from carpal_denoise.registry import drain
 
 __all__ = ["BalanceInfo", "balance", "balance_steps", "knight_ruiz", "sinkhorn_knopp", "BALANCERS"]
 
@@ -144,15 +145,7 @@ def knight_ruiz(
     a product (see the body); a true product repeats the stopping test, so the returned
     residual is that of a product.  ``callback`` gets the derived residual.
     """
-    return _drive(_knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum))
-
-
-def _drive(gen):
-    while True:
-        try:
-            next(gen)
-        except StopIteration as stop:
-            return stop.value
+    return drain(_knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum))
 
 
 def _knight_ruiz_steps(K, x0, tol, maxiter, callback, delta, Delta, rowsum, work=None):
@@ -331,7 +324,7 @@ def sinkhorn_knopp(
     x : numpy.ndarray, shape (n,)
     info : BalanceInfo
     """
-    return _drive(_sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum))
+    return drain(_sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum))
 
 
 def _sinkhorn_steps(K, x0, tol, maxiter, callback, rowsum, work=None):

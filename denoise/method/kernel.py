@@ -37,6 +37,7 @@ from scipy.sparse.csgraph import reverse_cuthill_mckee
 
 from carpal_denoise.mesh.topology import Topology
 from carpal_denoise.method.solve import add_product
+from carpal_denoise.registry import drain
 
 __all__ = [
     "BANDWIDTH_RULES",
@@ -221,12 +222,7 @@ class KernelGraph:
         -------
         KernelGraph
         """
-        gen = cls.for_topology_steps(topology, reorder)
-        while True:
-            try:
-                next(gen)
-            except StopIteration as stop:
-                return stop.value
+        return drain(cls.for_topology_steps(topology, reorder))
 
     @classmethod
     def for_topology_steps(cls, topology: Topology, reorder: bool = False):
@@ -355,12 +351,7 @@ class KernelGraph:
         in row numbering with a vertex-face incidence matrix (built on first use), so
         every step is a 1-D gather, a 1-D product or a sparse product.
         """
-        gen = self.vertex_normals_t_steps(Ut)
-        while True:
-            try:
-                next(gen)
-            except StopIteration as stop:
-                return stop.value
+        return drain(self.vertex_normals_t_steps(Ut))
 
     def vertex_normals_t_steps(self, Ut: np.ndarray):
         """:meth:`vertex_normals_t` as a generator that yields a label between its phases

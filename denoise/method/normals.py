@@ -46,7 +46,7 @@ import scipy.sparse as sp
 from carpal_denoise.mesh.topology import Topology, _cross, for_blocks
 from carpal_denoise.method.balancing import knight_ruiz
 from carpal_denoise.method.solve import add_product, cg
-from carpal_denoise.registry import Progress
+from carpal_denoise.registry import Progress, drain
 from carpal_denoise.runtime import release_freed_memory
 
 __all__ = ["FACE_GRAPHS", "FACE_RANGES", "FaceGraph", "auto_choice", "auto_steps", "crease_score",
@@ -265,7 +265,7 @@ def guidance_normals(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
     flattest one lies to one side and makes the filtered normals step); next to a
     crease the own patch straddles it and spreads much more.
     """
-    return _drain(guidance_normals_steps(N, areas, topology, ratio=ratio))
+    return drain(guidance_normals_steps(N, areas, topology, ratio=ratio))
 
 
 def guidance_normals_steps(N: np.ndarray, areas: np.ndarray, topology: Topology, *,
@@ -343,15 +343,6 @@ def mean_adjacent_distance(C: np.ndarray, edge_pairs: np.ndarray) -> float:
     return value if value > 0 else 1.0
 
 
-def _drain(gen: Generator):
-    """Run a generator to its end; its return value."""
-    while True:
-        try:
-            next(gen)
-        except StopIteration as stop:
-            return stop.value
-
-
 def _labelled(gen: Generator, label: str) -> Generator:
     """Run ``gen``, yielding ``label`` for each of its items and once at its end; returns
     its return value."""
@@ -366,7 +357,7 @@ def _labelled(gen: Generator, label: str) -> Generator:
 
 def _guidance_jumps(V: np.ndarray, F: np.ndarray, topology: Topology, smoothing: int) -> np.ndarray:
     """Angle in degrees between the guidance normals of every edge-adjacent face pair."""
-    return _drain(_guidance_jumps_steps(V, F, topology, smoothing))
+    return drain(_guidance_jumps_steps(V, F, topology, smoothing))
 
 
 def _guidance_jumps_steps(V, F, topology: Topology, smoothing: int) -> Generator:
@@ -423,7 +414,7 @@ def crease_score(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: flo
     Creases sharper than about ``180 - 2 angle`` degrees of dihedral (those that turn
     the normal by less than about 60 degrees) count as smooth.
     """
-    return _drain(crease_score_steps(V, F, topology, angle=angle, smoothing=smoothing))
+    return drain(crease_score_steps(V, F, topology, angle=angle, smoothing=smoothing))
 
 
 def crease_score_steps(V, F, topology: Topology, *, angle: float = 30.0,
@@ -471,7 +462,7 @@ def auto_choice(V: np.ndarray, topology: Topology, p: dict) -> str:
     creases; otherwise, with ``feature_detector='score'``, ``'face-normals'`` on a range
     scan (:func:`facing_share` at least ``scan_facing``), else ``'vertices'``.
     """
-    return _drain(auto_choice_steps(V, topology, p))
+    return drain(auto_choice_steps(V, topology, p))
 
 
 def auto_choice_steps(V: np.ndarray, topology: Topology, p: dict) -> Generator:
@@ -515,7 +506,7 @@ def use_face_scheme(V: np.ndarray, topology: Topology, p: dict) -> bool:
     """Whether method ``ours`` runs the face-normal scheme (alone or beside the vertex
     scheme) for these parameters and mesh: ``scheme='face-normals'``, or ``'auto'`` and
     :func:`auto_choice` is not ``'vertices'``."""
-    return _drain(use_face_scheme_steps(V, topology, p))
+    return drain(use_face_scheme_steps(V, topology, p))
 
 
 def use_face_scheme_steps(V: np.ndarray, topology: Topology, p: dict) -> Generator:

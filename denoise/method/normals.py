@@ -360,14 +360,22 @@ def _guidance_jumps(V: np.ndarray, F: np.ndarray, topology: Topology, smoothing:
     return drain(_guidance_jumps_steps(V, F, topology, smoothing))
 
 
-def _guidance_jumps_steps(V, F, topology: Topology, smoothing: int) -> Generator:
-    """:func:`_guidance_jumps` as a generator that yields a label between its phases."""
+def _smoothed_normals_steps(V, F, topology: Topology, smoothing: int) -> Generator:
+    """Unit face normals of ``V`` averaged ``smoothing`` times over the vertex ring of each
+    face (area-weighted, no range term), and the face areas; a generator that yields a
+    label between its phases and returns ``(N, area)``."""
     N, area = _normals_areas(np.asarray(V, dtype=np.float64), F)
     yield "face normals"
     B = yield from _labelled(topology.face_adjacency_vertex_steps(), "face rings")
     for _ in range(int(smoothing)):
         N = _unit(_patch_sums(B, area[:, None] * N))
         yield "smoothing"
+    return N, area
+
+
+def _guidance_jumps_steps(V, F, topology: Topology, smoothing: int) -> Generator:
+    """:func:`_guidance_jumps` as a generator that yields a label between its phases."""
+    N, area = yield from _smoothed_normals_steps(V, F, topology, smoothing)
     P = topology.face_adjacency_edge
     if len(P) == 0:
         return np.zeros(0)
@@ -392,7 +400,11 @@ def feature_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, angle: fl
     0.003-0.015 on the CT bones at 0.3-0.7 noise (docs/ours-default.md), but also
     0.04-0.06 on coarse smooth meshes (the decimated frog bone): see :func:`crease_score`.
     """
-    jumps = _guidance_jumps(V, F, topology, smoothing)
+    return _share_above(_guidance_jumps(V, F, topology, smoothing), angle)
+
+
+def _share_above(jumps: np.ndarray, angle: float) -> float:
+    """Share of the jumps above ``angle`` (0 without any)."""
     return float(np.mean(jumps > angle)) if len(jumps) else 0.0
 
 
@@ -437,12 +449,14 @@ def facing_share(V: np.ndarray, F: np.ndarray, topology: Topology, *, smoothing:
     reads about 1; a closed surface has a zero mean normal and an open tube (a bone cut
     at the shaft) about 0.5; 0 for a mesh without a boundary edge (closed: not a scan).
     """
+    return drain(facing_share_steps(V, F, topology, smoothing=smoothing))
+
+
+def facing_share_steps(V, F, topology: Topology, *, smoothing: int = 2) -> Generator:
+    """:func:`facing_share` as a generator that yields a label between its phases."""
     if topology.n_faces == 0 or not np.any(topology.edge_face_count == 1):
         return 0.0
-    N, area, _ = face_geometry(np.asarray(V, dtype=np.float64), F)
-    B = topology.face_adjacency_vertex
-    for _ in range(int(smoothing)):
-        N = _unit(B @ (area[:, None] * N))
+    N, area = yield from _smoothed_normals_steps(V, F, topology, smoothing)
     m = (area[:, None] * N).sum(axis=0)
     if not np.any(m):
         return 0.0
@@ -483,13 +497,12 @@ def auto_choice_steps(V: np.ndarray, topology: Topology, p: dict) -> Generator:
     if p.get("feature_detector", "share") == "score":
         if (yield from crease_score_steps(V, topology.F, topology))[0] >= float(p["feature_score"]):
             choice = "both"
-        elif facing_share(V, topology.F, topology) >= float(p["scan_facing"]):
+        elif (yield from facing_share_steps(V, topology.F, topology)) >= float(p["scan_facing"]):
             choice = "face-normals"
         else:
             choice = "vertices"
     else:
-        jumps = yield from _guidance_jumps_steps(V, topology.F, topology, 2)
-        share = float(np.mean(jumps > 30.0)) if len(jumps) else 0.0
+        share = _share_above((yield from _guidance_jumps_steps(V, topology.F, topology, 2)), 30.0)
         choice = "both" if share >= float(p["feature_threshold"]) else "vertices"
     topology.derived["method.normals.choice"] = (key, choice)
     if choice == "vertices":

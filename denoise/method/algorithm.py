@@ -53,9 +53,9 @@ from carpal_denoise.method.kernel import BANDWIDTH_RULES, KERNELS, KernelGraph, 
 from carpal_denoise.method.normals import (
     FACE_GRAPHS,
     FACE_RANGES,
+    auto_choice_steps,
     auto_steps,
     face_filter_steps,
-    use_face_scheme_steps,
 )
 from carpal_denoise.method.solve import Workspace, add_product, cg_block_steps
 from carpal_denoise.registry import Method, Param, Progress, drain, estimates_wanted
@@ -405,16 +405,17 @@ class OursSolver:
         # this run owns the work buffers now; an older generator of this solver that is
         # resumed later stops with an error (_throttle) instead of sharing them
         run = self._run = object()
-        if p["scheme"] != "vertices" and (yield from self._throttle(
-                use_face_scheme_steps(V, self.topology, p), clock, 0.0, "crease detector", run)):
-            if p["scheme"] == "auto":  # method/normals.py: both schemes, one is kept
-                return (yield from auto_steps(self, V, params))
+        if p["scheme"] == "face-normals":  # method/normals.py
             return (yield from face_filter_steps(self.topology, V, p))
-        out = V.copy()
+        if p["scheme"] == "auto":
+            choice = yield from self._throttle(auto_choice_steps(V, self.topology, p), clock, 0.0,
+                                               "crease detector", run)
+            if choice != "vertices":  # method/normals.py: the face scheme, or both and one kept
+                return (yield from auto_steps(self, V, params, choice=choice))
         records: list[dict] = []
         if self.topology.n_vertices == 0 or len(self.topology.edges) == 0:
             yield Progress(1.0, "no edges: nothing to do", 0)
-            return out, {"iterations": 0, "records": records}
+            return V.copy(), {"iterations": 0, "records": records}
         g = yield from self._throttle(
             KernelGraph.for_topology_steps(self.topology, reorder=True), clock, 0.0, "setup",
             run)
@@ -566,14 +567,12 @@ class OursSolver:
                            f"outer {k + 1}/{n_outer}: balance {binfo.iterations} it, "
                            f"CG {cinfo.iterations} it, moved {change:.3g}", k + 1, estimate)
             self._check_owner(run)
-        # out is a new array: nothing returned is a work buffer
-        out[g.active] = u if shift is None else u + shift
         info = {
             "iterations": len(records),
             "records": records,
             "converged": all(r["sinkhorn_converged"] and r["cg_converged"] for r in records),
         }
-        return out, info
+        return estimate_of(u), info  # a new array: nothing returned is a work buffer
 
     def operators(self, U, V=None, *, x0=None, _checked=None, **params) -> Operators:
         """The matrices of one outer iteration at the estimate ``U`` (active vertices).

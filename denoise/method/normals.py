@@ -565,7 +565,7 @@ def _scaled(gen, lo: float, hi: float):
                        estimate=getattr(prog, "estimate", None))
 
 
-def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
+def auto_steps(solver, V: np.ndarray, params: dict, *, choice: str | None = None) -> Generator:
     """``scheme='auto'`` where :func:`auto_choice` is not ``'vertices'``; returns ``(U, info)``.
 
     On a range scan without creases the face scheme alone; on a creased mesh both
@@ -573,12 +573,15 @@ def auto_steps(solver, V: np.ndarray, params: dict) -> Generator:
     the vertex scheme's by at least ``feature_margin``, else the vertex scheme.
 
     ``solver`` is the calling :class:`~carpal_denoise.method.algorithm.OursSolver`, ``params``
-    its parameters as given.  ``info["scheme"]`` names the pick and
-    ``info["residual_correlation"]`` holds both scores.
+    its parameters as given, ``choice`` the :func:`auto_choice` of ``V`` if the caller has
+    it.  ``info["scheme"]`` names the pick and ``info["residual_correlation"]`` holds both
+    scores.
     """
     topology = solver.topology
     p = solver._params(params)
-    if auto_choice(V, topology, p) == "face-normals":  # a range scan: the face scheme alone
+    if choice is None:
+        choice = auto_choice(V, topology, p)
+    if choice == "face-normals":  # a range scan: the face scheme alone
         U, info = yield from face_filter_steps(topology, V, p)
         return U, {**info, "scheme": "face-normals"}
     U_v, info_v = yield from _scaled(solver.steps(V, **{**params, "scheme": "vertices"}), 0.0, 0.3)
